@@ -1,0 +1,1 @@
+"""Host-side preprocessing, TFDS builder and the grain pipeline."""

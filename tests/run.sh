@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The README's test command: installs sp-jax with its test extra, then runs the suite (slow cases excluded).
+# pytest's exit code 5 (no tests collected) is a failure here, never a silent pass.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+python3 -m pip install -q -e ".[test]" || exit 1
+python3 -m pytest -q "$@"
+rc=$?
+if [ "$rc" -eq 5 ]; then echo "tests/run.sh: pytest collected no tests" >&2; exit 1; fi
+exit "$rc"
