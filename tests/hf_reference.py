@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 import torch
 import transformers
-
 from sp_jax.models.config import ModelConfig
 
 # Small ids for the special tokens so the tiny vocabulary can hold them.
@@ -103,7 +102,7 @@ def _stack(trees: list[dict[str, Any]]) -> dict[str, Any]:
 def hf_vision_to_params(
     hf_model: transformers.Qwen3VLForConditionalGeneration, config: ModelConfig, prefix: str = "model.visual"
 ) -> dict[str, Any]:
-    """HF `model.visual.*` → the `visual/` subtree of docs/architecture.md (numpy float32, Linear weights transposed)."""
+    """HF `model.visual.*` → the `visual/` subtree of docs/architecture.md (numpy fp32, Linear weights transposed)."""
     v = config.vision
     d, nv, dv = v.hidden_size, v.num_heads, v.head_dim
     sd = {k[len(prefix) + 1 :]: t for k, t in hf_model.state_dict().items() if k.startswith(prefix + ".")}
