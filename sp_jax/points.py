@@ -1,0 +1,179 @@
+"""The answer format `[(u, v, Z), ...]`: formatting, a total parser, and the pixel / camera conversions (DESIGN §3).
+
+`u, v` are integers in [0, 1000) relative to the image width / height (u = floor(1000·x/W), clipped to 0..999), `Z` is
+the depth in integer millimetres. The parser never raises: every string yields the valid points it contains plus a
+`(fragment, reason)` for each candidate it refused, so a scorer can count a bad answer as wrong and say why.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sp_jax import geometry
+
+UV_RANGE = 1000  # u, v in [0, UV_RANGE)
+Z_MAX_MM = 65535  # depth is uint16 millimetres (DESIGN §4); a larger Z cannot come from any depth map
+
+Point = tuple[int, int, int | None]  # (u, v, Z mm); Z is None when the answer gave a 2-tuple
+
+# Innermost parenthesised group: no brackets inside, so nested / extra brackets around tuples are harmless.
+_TUPLE = re.compile(r"\(([^()\[\]]*)\)")
+_INT = re.compile(r"[+-]?[0-9]+", re.ASCII)
+_FLOAT = re.compile(r"[+-]?([0-9]+\.[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?[0-9]+[eE][+-]?[0-9]+", re.ASCII)
+_DIGIT = re.compile(r"[0-9]", re.ASCII)
+_FLOOR_GUARD = 1e-6
+_MAX_FRAGMENT = 80  # characters of a dropped fragment kept for the report
+
+
+@dataclass
+class ParseResult:
+    """Valid points `[(u, v, Z | None), ...]` in answer order, and `(fragment, reason)` for everything refused."""
+
+    points: list[Point] = field(default_factory=list)
+    dropped: list[tuple[str, str]] = field(default_factory=list)
+
+    @property
+    def missing_z(self) -> int:
+        """How many points came as 2-tuples (no depth)."""
+        return sum(p[2] is None for p in self.points)
+
+
+def _short(text: str) -> str:
+    return text if len(text) <= _MAX_FRAGMENT else text[: _MAX_FRAGMENT - 3] + "..."
+
+
+def _parse_tuple(body: str) -> Point | str:
+    """One tuple's inside -> a point, or the reason it is refused."""
+    fields = [f.strip() for f in body.split(",")]
+    if len(fields) not in (2, 3):
+        return f"expected 2 or 3 values, got {len(fields) if body.strip() else 0}"
+    values = []
+    for name, text in zip(("u", "v", "Z"), fields, strict=False):
+        if _INT.fullmatch(text):
+            values.append(int(text))
+        elif _FLOAT.fullmatch(text):
+            return f"{name} is not an integer: {_short(text)!r}"
+        else:
+            return f"{name} is not a number: {_short(text)!r}"
+    u, v = values[0], values[1]
+    for name, c in (("u", u), ("v", v)):
+        if not 0 <= c < UV_RANGE:
+            return f"{name}={c} outside [0, {UV_RANGE})"
+    if len(values) == 2:
+        return (u, v, None)
+    z = values[2]
+    if not 0 < z <= Z_MAX_MM:
+        return f"Z={z} mm outside (0, {Z_MAX_MM}]"
+    return (u, v, z)
+
+
+def parse(text: object) -> ParseResult:
+    """Every `(u, v, Z)` / `(u, v)` tuple of `text`, validated; total (never raises, whatever `text` is)."""
+    result = ParseResult()
+    if not isinstance(text, str):
+        result.dropped.append((_short(repr(text)), f"answer is not a string but {type(text).__name__}"))
+        return result
+    rest = []  # text outside the matched tuples, to report numbers the format could not place
+    pos = 0
+    for m in _TUPLE.finditer(text):
+        rest.append(text[pos : m.start()])
+        pos = m.end()
+        point = _parse_tuple(m.group(1))
+        if isinstance(point, str):
+            result.dropped.append((_short(m.group(0)), point))
+        else:
+            result.points.append(point)
+    tail = text[pos:]
+    # An opening parenthesis with no closing one is a truncated tuple (generation hit its length limit).
+    if "(" in tail:
+        cut = tail.rindex("(")
+        rest.append(tail[:cut])
+        result.dropped.append((_short(tail[cut:]), "unclosed tuple (truncated answer)"))
+    else:
+        rest.append(tail)
+    for chunk in rest:
+        if _DIGIT.search(chunk):
+            result.dropped.append((_short(chunk.strip()), "numbers outside any (...) tuple"))
+    return result
+
+
+def format_points(points: Iterable[Sequence[int | None]]) -> str:
+    """`[(u, v, Z), ...]` (or `(u, v)` where Z is None / absent); raises ValueError for values the parser would drop."""
+    parts = []
+    for i, p in enumerate(points):
+        p = tuple(p)
+        if len(p) == 3 and p[2] is None:
+            p = p[:2]
+        if len(p) not in (2, 3) or not all(isinstance(c, int | np.integer) and not isinstance(c, bool) for c in p):
+            raise ValueError(f"point {i}: expected 2 or 3 integers, got {p!r}")
+        text = "(" + ", ".join(str(int(c)) for c in p) + ")"
+        parsed = _parse_tuple(text[1:-1])
+        if isinstance(parsed, str):
+            raise ValueError(f"point {i}: {parsed}")
+        parts.append(text)
+    return "[" + ", ".join(parts) + "]"
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Pixels <-> (u, v).
+
+
+def to_uv(x: np.ndarray | float, y: np.ndarray | float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates in [0, W] x [0, H] -> int `(u, v)`: floor(1000·x/W), floor(1000·y/H), clipped to 0..999.
+
+    The clip only matters on the far edge (x == W); coordinates outside the image raise instead of being clipped.
+    The floor carries a 1e-6 guard (in u units, i.e. 1e-9·W pixels) so that x = u·W/1000 that went through floating
+    point (back-projection and projection) maps back to u rather than u - 1; the range check allows the same slack.
+    """
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    for name, c, size in (("x", x, width), ("y", y, height)):
+        if size <= 0:
+            raise ValueError(f"image size must be positive, got {width}x{height}")
+        rel = UV_RANGE * c / size
+        bad = ~np.isfinite(c) | (rel < -_FLOOR_GUARD) | (rel > UV_RANGE + _FLOOR_GUARD)
+        if bad.any():
+            raise ValueError(f"{name} outside the image [0, {size}]: {c[bad].reshape(-1)[:5].tolist()}")
+    u = np.clip(np.floor(UV_RANGE * x / width + _FLOOR_GUARD), 0, UV_RANGE - 1).astype(np.int64)
+    v = np.clip(np.floor(UV_RANGE * y / height + _FLOOR_GUARD), 0, UV_RANGE - 1).astype(np.int64)
+    return u, v
+
+
+def from_uv(u: np.ndarray | int, v: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """`(u, v)` -> pixel coordinates `(x, y)` = (u·W/1000, v·H/1000); lookups read column floor(x), row floor(y)."""
+    return (np.asarray(u, dtype=np.float64) * width / UV_RANGE, np.asarray(v, dtype=np.float64) * height / UV_RANGE)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# (u, v, Z) <-> camera frame.
+
+
+def _uvz_array(points: Iterable[Sequence[int | None]] | np.ndarray) -> np.ndarray:
+    rows = []
+    for i, p in enumerate(points):
+        p = tuple(p)
+        if len(p) != 3 or p[2] is None:
+            raise ValueError(f"point {i} has no Z (a 2-tuple): it cannot be placed in the camera frame")
+        rows.append([float(c) for c in p])
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 3)
+
+
+def to_camera(
+    points: Iterable[Sequence[int | None]] | np.ndarray, image_size: tuple[int, int], intrinsics: Sequence[float]
+) -> np.ndarray:
+    """`(u, v, Z mm)` points -> camera-frame float `[N, 3]` metres (x = u·W/1000, y = v·H/1000, then back-project)."""
+    uvz = _uvz_array(points)
+    x, y = from_uv(uvz[:, 0], uvz[:, 1], *image_size)
+    return geometry.backproject(np.stack([x, y], axis=-1), uvz[:, 2] / 1000.0, intrinsics)
+
+
+def from_camera(xyz: np.ndarray, image_size: tuple[int, int], intrinsics: Sequence[float]) -> np.ndarray:
+    """Camera-frame `[N, 3]` metres -> int `[N, 3]` `(u, v, Z mm)`; raises for points outside the image or behind it."""
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    xy = geometry.project(xyz, intrinsics)
+    u, v = to_uv(xy[:, 0], xy[:, 1], *image_size)
+    z = np.rint(xyz[:, 2] * 1000.0).astype(np.int64)
+    return np.stack([u, v, z], axis=-1)
