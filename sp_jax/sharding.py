@@ -1,0 +1,219 @@
+"""Device mesh `('data', 'fsdp', 'tensor')` and the one logical-axis rules table.
+
+Every parameter and the main activations carry logical axis names (docs/architecture.md). `LOGICAL_RULES` maps them
+onto the mesh in flax's format (a priority-ordered list of `(logical name, mesh axes)`), so the same table drives both
+`nn.with_logical_constraint` inside the model (under `nn.logical_axis_rules(LOGICAL_RULES)`) and the parameter
+shardings built here.
+
+Resolution follows flax (rules are tried in order; a mesh axis is used at most once per array) with one addition for
+parameters: a rule applies to a dimension only if the dimension's size is divisible by the mesh axes' total size. A
+dimension that no rule can take stays replicated, and later "fallback" rules give its mesh axis to another dimension
+(e.g. a `vocab` that does not divide `tensor` leaves `tensor` to `embed`). So any mesh works for any config, and
+`replicated_fraction` reports what that costs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+MESH_AXES = ("data", "fsdp", "tensor")
+BATCH_AXES = ("data", "fsdp")
+
+MeshAxes = str | tuple[str, ...] | None
+
+# Priority-ordered. Tensor parallelism takes the head / MLP / vocab dimensions, FSDP the model-width dimensions; the
+# trailing fallbacks only fire when a primary dimension does not divide its mesh axis.
+LOGICAL_RULES: tuple[tuple[str, MeshAxes], ...] = (
+    # activations
+    ("batch", BATCH_AXES),
+    ("length", None),
+    ("act_embed", None),
+    ("act_heads", "tensor"),
+    ("act_vocab", "tensor"),
+    ("vit_tokens", None),
+    # parameters: tensor parallel
+    ("vocab", "tensor"),
+    ("heads", "tensor"),
+    ("kv_heads", "tensor"),
+    ("mlp", "tensor"),
+    ("vit_heads", "tensor"),
+    ("vit_mlp", "tensor"),
+    # parameters: fully sharded data parallel
+    ("embed", "fsdp"),
+    ("vit_embed", "fsdp"),
+    ("vit_merge", "fsdp"),
+    # fallbacks (non-divisible primaries)
+    ("vocab", "fsdp"),
+    ("mlp", "fsdp"),
+    ("heads", "fsdp"),
+    ("vit_mlp", "fsdp"),
+    ("vit_merge", "tensor"),
+    ("embed", "tensor"),
+    ("vit_embed", "tensor"),
+    ("vit_pos", "fsdp"),
+    ("vit_patch", "fsdp"),
+    # never sharded
+    ("layers", None),
+    ("deepstack", None),
+    ("head_dim", None),
+    ("vit_head_dim", None),
+    ("vit_qkv", None),
+    ("norm", None),
+)
+
+
+def make_mesh(data: int = 1, fsdp: int = -1, tensor: int = 1, devices: Sequence[jax.Device] | None = None) -> Mesh:
+    """A `jax.sharding.Mesh` over `('data', 'fsdp', 'tensor')`; one axis may be -1 (= all remaining devices).
+
+    Built with `jax.sharding.Mesh` (Auto axes) on purpose: `jax.make_mesh`'s default Explicit axes break Linen's
+    logical sharding.
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    sizes = [data, fsdp, tensor]
+    if sizes.count(-1) > 1:
+        raise ValueError(f"make_mesh: at most one axis may be -1, got data={data} fsdp={fsdp} tensor={tensor}")
+    if any(s == 0 or s < -1 for s in sizes):
+        raise ValueError(f"make_mesh: axis sizes must be positive or -1, got data={data} fsdp={fsdp} tensor={tensor}")
+    known = int(np.prod([s for s in sizes if s != -1]))
+    if -1 in sizes:
+        if len(devices) % known:
+            raise ValueError(f"make_mesh: {len(devices)} devices not divisible by data*tensor*fsdp(known) = {known}")
+        sizes[sizes.index(-1)] = len(devices) // known
+    if int(np.prod(sizes)) != len(devices):
+        raise ValueError(f"make_mesh: data*fsdp*tensor = {int(np.prod(sizes))} but {len(devices)} devices given")
+    return Mesh(np.asarray(devices).reshape(sizes), MESH_AXES)
+
+
+def _axes_size(mesh: Mesh, axes: MeshAxes) -> int:
+    if axes is None:
+        return 1
+    axes = (axes,) if isinstance(axes, str) else axes
+    return int(np.prod([mesh.shape[a] for a in axes]))
+
+
+def _flat(axes: MeshAxes) -> tuple[str, ...]:
+    if axes is None:
+        return ()
+    return (axes,) if isinstance(axes, str) else tuple(axes)
+
+
+def logical_to_spec(
+    names: Sequence[str | None],
+    shape: Sequence[int],
+    mesh: Mesh,
+    rules: Sequence[tuple[str, MeshAxes]] = LOGICAL_RULES,
+) -> PartitionSpec:
+    """The PartitionSpec of one array with logical `names` and `shape` (divisibility-aware, see module doc)."""
+    if len(names) != len(shape):
+        raise ValueError(f"logical names {tuple(names)} do not match shape {tuple(shape)}")
+    known = {rule for rule, _ in rules}
+    unknown = [n for n in names if n is not None and n not in known]
+    if unknown:
+        raise ValueError(f"logical axis names {unknown} have no rule in the sharding table")
+    result: list[MeshAxes] = [None] * len(names)
+    assigned = [n is None for n in names]
+    used: set[str] = set()
+    for rule_name, mesh_axes in rules:
+        for pos, name in enumerate(names):
+            if assigned[pos] or name != rule_name:
+                continue
+            if mesh_axes is None:
+                assigned[pos] = True
+                continue
+            axes = _flat(mesh_axes)
+            if used.intersection(axes) or shape[pos] % _axes_size(mesh, axes):
+                continue
+            result[pos] = mesh_axes
+            assigned[pos] = True
+            used.update(axes)
+    return PartitionSpec(*result)
+
+
+def _is_box(x: Any) -> bool:
+    return isinstance(x, nn.Partitioned)
+
+
+def param_shardings(abstract: Any, mesh: Mesh, rules: Sequence[tuple[str, MeshAxes]] = LOGICAL_RULES) -> Any:
+    """NamedShardings for a parameter tree whose leaves are flax `Partitioned` boxes (e.g. from
+    `jax.eval_shape(model.init, ...)` with `nn.with_logical_partitioning`). Returns the unboxed tree structure."""
+
+    def one(path: tuple[Any, ...], leaf: Any) -> NamedSharding:
+        if not _is_box(leaf):
+            raise ValueError(f"parameter {jax.tree_util.keystr(path)} carries no logical axis names")
+        shape = leaf.value.shape
+        try:
+            spec = logical_to_spec(leaf.names, shape, mesh, rules)
+        except ValueError as e:
+            raise ValueError(f"parameter {jax.tree_util.keystr(path)}: {e}") from e
+        return NamedSharding(mesh, spec)
+
+    return jax.tree_util.tree_map_with_path(one, abstract, is_leaf=_is_box)
+
+
+def unbox(tree: Any) -> Any:
+    """Drop the logical-axis boxes: the plain nested dict of arrays (or ShapeDtypeStructs)."""
+    return nn.meta.unbox(tree)
+
+
+def replicated_fraction(abstract: Any, shardings: Any) -> float:
+    """Fraction of parameter bytes held in full on every device (leaves whose sharding splits nothing)."""
+    leaves = jax.tree.leaves(unbox(abstract))
+    shards = jax.tree.leaves(shardings, is_leaf=lambda x: isinstance(x, NamedSharding))
+    if len(leaves) != len(shards):
+        raise ValueError(f"replicated_fraction: {len(leaves)} parameters but {len(shards)} shardings")
+    total = replicated = 0
+    for leaf, sharding in zip(leaves, shards, strict=True):
+        nbytes = int(np.prod(leaf.shape)) * np.dtype(leaf.dtype).itemsize
+        total += nbytes
+        if sharding.is_fully_replicated:
+            replicated += nbytes
+    return replicated / max(total, 1)
+
+
+# --- batches ---------------------------------------------------------------------------------------------------------
+
+# Batch axis of each batch-contract key (docs/architecture.md); other keys (the packed vision inputs) are replicated.
+BATCH_AXIS: Mapping[str, int] = {
+    "input_ids": 0,
+    "attention_mask": 0,
+    "loss_mask": 0,
+    "targets": 0,
+    "positions": 1,
+}
+
+
+def batch_sharding(mesh: Mesh, ndim: int, batch_axis: int = 0) -> NamedSharding:
+    """Sharding of an array whose `batch_axis` is split over `('data', 'fsdp')`, everything else replicated."""
+    spec = [None] * ndim
+    spec[batch_axis] = BATCH_AXES
+    return NamedSharding(mesh, PartitionSpec(*spec))
+
+
+def batch_shardings(batch: Mapping[str, Any], mesh: Mesh) -> dict[str, Any]:
+    """Shardings for a batch dict: batch-contract keys over `('data', 'fsdp')`, nested dicts (vision inputs)
+    replicated. The batch size must divide `data * fsdp` (a silent replication would hide a misconfigured run)."""
+    n = _axes_size(mesh, BATCH_AXES)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    out: dict[str, Any] = {}
+    for key, value in batch.items():
+        if isinstance(value, Mapping):
+            out[key] = jax.tree.map(lambda _: replicated, dict(value))
+        elif key in BATCH_AXIS:
+            axis = BATCH_AXIS[key]
+            if value.shape[axis] % n:
+                raise ValueError(f"batch[{key!r}]: batch size {value.shape[axis]} not divisible by data*fsdp = {n}")
+            out[key] = batch_sharding(mesh, value.ndim, axis)
+        else:
+            out[key] = replicated
+    return out
+
+
+def shard_batch(batch: Mapping[str, Any], mesh: Mesh) -> dict[str, Any]:
+    """`jax.device_put` a host batch onto the mesh with `batch_shardings`."""
+    return jax.device_put(dict(batch), batch_shardings(batch, mesh))
