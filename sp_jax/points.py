@@ -31,10 +31,15 @@ _MAX_FRAGMENT = 80  # characters of a dropped fragment kept for the report
 
 @dataclass
 class ParseResult:
-    """Valid points `[(u, v, Z | None), ...]` in answer order, and `(fragment, reason)` for everything refused."""
+    """Valid points `[(u, v, Z | None), ...]` in answer order, and `(fragment, reason)` for everything refused.
+
+    `out_of_range` repeats the refused tuples that were well-formed integers (u or v outside [0, 1000), or an
+    impossible Z): they are points the model did predict, so scorers count them as wrong points, not as silence.
+    """
 
     points: list[Point] = field(default_factory=list)
     dropped: list[tuple[str, str]] = field(default_factory=list)
+    out_of_range: list[tuple[int, ...]] = field(default_factory=list)
 
     @property
     def missing_z(self) -> int:
@@ -46,8 +51,8 @@ def _short(text: str) -> str:
     return text if len(text) <= _MAX_FRAGMENT else text[: _MAX_FRAGMENT - 3] + "..."
 
 
-def _parse_tuple(body: str) -> Point | str:
-    """One tuple's inside -> a point, or the reason it is refused."""
+def _integers(body: str) -> list[int] | str:
+    """One tuple's inside -> its 2 or 3 integers, or the reason it is not a well-formed integer tuple."""
     fields = [f.strip() for f in body.split(",")]
     if len(fields) not in (2, 3):
         return f"expected 2 or 3 values, got {len(fields) if body.strip() else 0}"
@@ -59,16 +64,16 @@ def _parse_tuple(body: str) -> Point | str:
             return f"{name} is not an integer: {_short(text)!r}"
         else:
             return f"{name} is not a number: {_short(text)!r}"
-    u, v = values[0], values[1]
-    for name, c in (("u", u), ("v", v)):
+    return values
+
+
+def _range_error(values: Sequence[int]) -> str | None:
+    for name, c in zip(("u", "v"), values[:2], strict=True):
         if not 0 <= c < UV_RANGE:
             return f"{name}={c} outside [0, {UV_RANGE})"
-    if len(values) == 2:
-        return (u, v, None)
-    z = values[2]
-    if not 0 < z <= Z_MAX_MM:
-        return f"Z={z} mm outside (0, {Z_MAX_MM}]"
-    return (u, v, z)
+    if len(values) == 3 and not 0 < values[2] <= Z_MAX_MM:
+        return f"Z={values[2]} mm outside (0, {Z_MAX_MM}]"
+    return None
 
 
 def parse(text: object) -> ParseResult:
@@ -82,11 +87,14 @@ def parse(text: object) -> ParseResult:
     for m in _TUPLE.finditer(text):
         rest.append(text[pos : m.start()])
         pos = m.end()
-        point = _parse_tuple(m.group(1))
-        if isinstance(point, str):
-            result.dropped.append((_short(m.group(0)), point))
+        values = _integers(m.group(1))
+        if isinstance(values, str):
+            result.dropped.append((_short(m.group(0)), values))
+        elif reason := _range_error(values):
+            result.dropped.append((_short(m.group(0)), reason))
+            result.out_of_range.append(tuple(values))
         else:
-            result.points.append(point)
+            result.points.append((values[0], values[1], values[2] if len(values) == 3 else None))
     tail = text[pos:]
     # An opening parenthesis with no closing one is a truncated tuple (generation hit its length limit).
     if "(" in tail:
@@ -110,11 +118,9 @@ def format_points(points: Iterable[Sequence[int | None]]) -> str:
             p = p[:2]
         if len(p) not in (2, 3) or not all(isinstance(c, int | np.integer) and not isinstance(c, bool) for c in p):
             raise ValueError(f"point {i}: expected 2 or 3 integers, got {p!r}")
-        text = "(" + ", ".join(str(int(c)) for c in p) + ")"
-        parsed = _parse_tuple(text[1:-1])
-        if isinstance(parsed, str):
-            raise ValueError(f"point {i}: {parsed}")
-        parts.append(text)
+        if reason := _range_error([int(c) for c in p]):
+            raise ValueError(f"point {i}: {reason}")
+        parts.append("(" + ", ".join(str(int(c)) for c in p) + ")")
     return "[" + ", ".join(parts) + "]"
 
 

@@ -60,6 +60,13 @@ def test_parse_table(text, points, reasons):
         assert want in got
 
 
+def test_out_of_range_tuples_are_kept_for_scoring():
+    result = P.parse("[(1200, 5, 300), (5, 6, 7), (12.5, 3, 4), (-1, 2)]")
+    assert result.points == [(5, 6, 7)]
+    assert result.out_of_range == [(1200, 5, 300), (-1, 2)]  # well-formed: the scorer counts them as wrong points
+    assert len(result.dropped) == 3
+
+
 def test_format_round_trip_and_validation():
     pts = [(12, 34, 567), (0, 999, 65535), (5, 6, None)]
     text = P.format_points(pts)
