@@ -1,0 +1,129 @@
+"""Generation: prefill + KV-cache decoding as one jitted `lax.while_loop`, greedy or sampled.
+
+Prompts are LEFT padded (`attention_mask` 0 at the start of a row), so every row's last prompt token sits at index
+T-1 and the new tokens of all rows are written to the same cache slots. Positions continue with the rope delta
+(qwen3vl_spec §3): the n-th new token of row b gets `len_b + n + delta_b` on all three M-RoPE axes, where `len_b` is
+the row's number of real prompt tokens. DeepStack and the vision towers run only in the prefill.
+
+Sampling follows HF's processor order: temperature, then top-k, then top-p (nucleus; a token is kept while the
+probability mass ranked strictly above it is < p, so the top token always survives), then a categorical draw. Ties at
+a threshold are all kept (HF breaks them by index). A row stops after emitting one of `eos_ids`; its later slots hold
+`pad_id`, and the loop exits early once every row has stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplingConfig:
+    """How the next token is chosen. `do_sample=False` is greedy (argmax) and ignores the rest."""
+
+    do_sample: bool = False
+    temperature: float = 1.0
+    top_k: int = 0  # 0 = off
+    top_p: float = 1.0  # 1.0 = off
+
+    def __post_init__(self) -> None:
+        if self.do_sample and not self.temperature > 0:
+            raise ValueError(f"temperature must be > 0 when sampling, got {self.temperature}")
+        if self.top_k < 0:
+            raise ValueError(f"top_k must be >= 0, got {self.top_k}")
+        if not 0 < self.top_p <= 1:
+            raise ValueError(f"top_p must be in (0, 1], got {self.top_p}")
+
+
+# SpatialPoint's decoding settings (paper: nucleus p = 0.9, top-k 50, temperature 0.1).
+PAPER_SAMPLING = SamplingConfig(do_sample=True, temperature=0.1, top_k=50, top_p=0.9)
+
+
+def filter_logits(logits: Array, sampling: SamplingConfig) -> Array:
+    """Temperature, top-k and top-p applied to logits [B, V] → float32 logits with the removed entries at -inf."""
+    logits = logits.astype(jnp.float32) / sampling.temperature
+    neg_inf = jnp.float32(-jnp.inf)
+    if sampling.top_k:
+        # Descending top-k values; everything below the k-th is removed.
+        ranked = jax.lax.top_k(logits, min(sampling.top_k, logits.shape[-1]))[0]
+        logits = jnp.where(logits < ranked[..., -1:], neg_inf, logits)
+    elif sampling.top_p < 1:
+        ranked = -jnp.sort(-logits, axis=-1)
+    if sampling.top_p < 1:
+        probs = jax.nn.softmax(ranked, axis=-1)
+        mass_above = jnp.cumsum(probs, axis=-1) - probs
+        n_keep = jnp.sum(mass_above < sampling.top_p, axis=-1, keepdims=True)  # >= 1: the top token has mass 0 above
+        threshold = jnp.take_along_axis(ranked, n_keep - 1, axis=-1)
+        logits = jnp.where(logits < threshold, neg_inf, logits)
+    return logits
+
+
+def next_token(logits: Array, sampling: SamplingConfig, rng: Array) -> Array:
+    """logits [B, V] → token ids [B] int32 (argmax, or a draw from the filtered distribution)."""
+    if not sampling.do_sample:
+        return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    return jax.random.categorical(rng, filter_logits(logits, sampling), axis=-1).astype(jnp.int32)
+
+
+StepFn = Callable[[Array, Array, Any], tuple[Array, Any]]
+
+
+def decode_loop(
+    step: StepFn,
+    first_logits: Array,
+    cache: Any,
+    next_positions: Array,
+    rng: Array,
+    *,
+    max_new_tokens: int,
+    eos_ids: Sequence[int],
+    pad_id: int,
+    sampling: SamplingConfig,
+) -> tuple[Array, Array]:
+    """The decode `while_loop` after a prefill.
+
+    Args:
+      step: `(tokens [B] int32, positions [B] int32, cache) -> (logits [B, V], cache)`: one decoding step at the given
+        (1D, broadcast over the three M-RoPE axes) positions.
+      first_logits: [B, V] logits at the last prompt token (from the prefill).
+      cache: the KV cache after the prefill, with room for `max_new_tokens - 1` more tokens.
+      next_positions: [B] position of the first new token (`len_b + delta_b`).
+      rng: PRNG key (unused when greedy).
+
+    Returns:
+      (tokens [B, max_new_tokens] int32, padded with `pad_id` after a row's eos and after the last step;
+       length [] int32, the number of new-token columns filled, <= max_new_tokens; the loop ran `length - 1`
+       steps).
+    """
+    b = first_logits.shape[0]
+    eos = jnp.asarray(list(eos_ids), jnp.int32)
+
+    def choose(logits: Array, done: Array, key: Array) -> tuple[Array, Array]:
+        tok = next_token(logits, sampling, key)
+        tok = jnp.where(done, jnp.int32(pad_id), tok)
+        return tok, done | jnp.isin(tok, eos)
+
+    rng, key = jax.random.split(rng)
+    tok, done = choose(first_logits, jnp.zeros((b,), bool), key)
+    tokens = jnp.full((b, max_new_tokens), pad_id, jnp.int32).at[:, 0].set(tok)
+
+    def cond(state: tuple[Any, ...]) -> Array:
+        n, _, _, done, _, _ = state
+        return (n < max_new_tokens) & ~jnp.all(done)
+
+    def body(state: tuple[Any, ...]) -> tuple[Any, ...]:
+        n, tokens, tok, done, cache, rng = state
+        logits, cache = step(tok, next_positions + n - 1, cache)
+        rng, key = jax.random.split(rng)
+        tok, done = choose(logits, done, key)
+        tokens = jax.lax.dynamic_update_slice_in_dim(tokens, tok[:, None], n, axis=1)
+        return n + 1, tokens, tok, done, cache, rng
+
+    n, tokens, *_ = jax.lax.while_loop(cond, body, (jnp.int32(1), tokens, tok, done, cache, rng))
+    return tokens, n
