@@ -1,0 +1,267 @@
+"""Qwen3-VL vision tower (HF `Qwen3VLVisionModel`, qwen3vl_spec §1) in Flax Linen.
+
+Input is the packed dict of `models.vision_layout.vision_inputs` (all images of a batch in one sequence of N patches,
+merge-block-major); output is the final merger's tokens `[N/4, O]` and one DeepStack merger output per
+`deepstack_visual_indexes` entry `[K, N/4, O]`, both in the order of the images' `<|image_pad|>` tokens.
+
+Blocks run under `nn.scan` over the stacked `blocks/*` parameters (leading `layers` axis). The hidden states DeepStack
+needs are kept in a `[K, N, D]` scan carry that is overwritten at the chosen layers, so memory never grows with depth.
+With `runtime.scan_layers=False` the same stacked tree is sliced and each block applied in a Python loop (parameters
+are always created by the scanned definition, so the tree never depends on the flag).
+
+Einsum/shape letters: N patches, M = N/m^2 merged tokens, D vision width, O output width (text hidden), nv heads,
+dv head dim, Iv MLP width, K DeepStack layers, L blocks.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from sp_jax.models import layers
+from sp_jax.models.config import ModelConfig, VisionConfig
+
+_ACTIVATIONS = {
+    "gelu_pytorch_tanh": lambda x: jax.nn.gelu(x, approximate=True),
+    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
+}
+
+
+def _dense_init(names: tuple[str, ...]) -> Any:
+    return nn.with_logical_partitioning(nn.initializers.lecun_normal(), names)
+
+
+def _bias_init(names: tuple[str, ...]) -> Any:
+    return nn.with_logical_partitioning(nn.initializers.zeros, names)
+
+
+class _Attention(nn.Module):
+    """Full (non-causal) attention within each segment, 2D rope on q and k in float32."""
+
+    config: VisionConfig
+    dtype: jnp.dtype
+    param_dtype: jnp.dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> jax.Array:
+        """x `[N, D]`, cos/sin `[N, dv]` float32, mask `[1, 1, N, N]` bool → `[N, D]`."""
+        c = self.config
+        qkv = nn.DenseGeneral(
+            (3, c.num_heads, c.head_dim),
+            kernel_init=_dense_init(("vit_embed", "vit_qkv", "vit_heads", "vit_head_dim")),
+            bias_init=_bias_init(("vit_qkv", "vit_heads", "vit_head_dim")),
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            name="qkv",
+        )(x)  # [N, 3, nv, dv]
+        q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
+        q = layers.apply_rope(q, cos[:, None], sin[:, None]).astype(self.dtype)
+        k = layers.apply_rope(k, cos[:, None], sin[:, None]).astype(self.dtype)
+        out = layers.attention(q[None], k[None], v[None], mask)[0]  # [N, nv, dv]
+        return nn.DenseGeneral(
+            c.hidden_size,
+            axis=(-2, -1),
+            kernel_init=_dense_init(("vit_heads", "vit_head_dim", "vit_embed")),
+            bias_init=_bias_init(("vit_embed",)),
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            name="proj",
+        )(out)
+
+
+class _Mlp(nn.Module):
+    config: VisionConfig
+    dtype: jnp.dtype
+    param_dtype: jnp.dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """`[N, D]` → fc1 → tanh-GELU → fc2 → `[N, D]`."""
+        c = self.config
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        h = nn.Dense(
+            c.intermediate_size,
+            kernel_init=_dense_init(("vit_embed", "vit_mlp")),
+            bias_init=_bias_init(("vit_mlp",)),
+            name="fc1",
+            **kw,
+        )(x)
+        h = _ACTIVATIONS[c.hidden_act](h)
+        return nn.Dense(
+            c.hidden_size,
+            kernel_init=_dense_init(("vit_mlp", "vit_embed")),
+            bias_init=_bias_init(("vit_embed",)),
+            name="fc2",
+            **kw,
+        )(h)
+
+
+class _Block(nn.Module):
+    """Pre-norm ViT block: `x + attn(norm1(x))`, then `x + mlp(norm2(x))`."""
+
+    config: VisionConfig
+    dtype: jnp.dtype
+    param_dtype: jnp.dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> jax.Array:
+        kw = dict(config=self.config, dtype=self.dtype, param_dtype=self.param_dtype)
+        eps = self.config.layer_norm_eps
+        x = x + _Attention(name="attn", **kw)(layers.LayerNorm(eps, name="norm1")(x), cos, sin, mask)
+        x = x + _Mlp(name="mlp", **kw)(layers.LayerNorm(eps, name="norm2")(x))
+        return nn.with_logical_constraint(x, ("vit_tokens", "act_embed"))
+
+
+def _scan_body(block: _Block, carry: tuple[jax.Array, jax.Array], layer: jax.Array, cos, sin, mask, ds_layers):
+    """One scan step: run block `layer`, and keep its output in DeepStack slot k where ds_layers[k] == layer."""
+    x, ds = carry  # [N, D], [K, N, D]
+    x = block(x, cos, sin, mask)
+    hit = jnp.asarray(ds_layers, jnp.int32) == layer  # [K]
+    return (x, jnp.where(hit[:, None, None], x[None], ds)), None
+
+
+class _PatchMerger(nn.Module):
+    """LayerNorm, group each 2x2 block's patches into one `[m*m*D]` row, fc1 → erf-GELU → fc2.
+
+    `postshuffle=False` (final merger) normalises each patch over D before grouping; `True` (DeepStack mergers)
+    normalises the grouped row over m*m*D.
+    """
+
+    config: VisionConfig
+    postshuffle: bool
+    dtype: jnp.dtype
+    param_dtype: jnp.dtype
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        """`[N, D]` → `[M, O]`."""
+        c = self.config
+        width = c.hidden_size * c.merge_unit
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        norm = layers.LayerNorm(c.layer_norm_eps, name="norm")
+        x = norm(x.reshape(-1, width)) if self.postshuffle else norm(x).reshape(-1, width)
+        x = nn.Dense(
+            width,
+            kernel_init=_dense_init(("vit_merge", "vit_mlp")),
+            bias_init=_bias_init(("vit_mlp",)),
+            name="fc1",
+            **kw,
+        )(x)
+        x = jax.nn.gelu(x, approximate=False)
+        x = nn.Dense(
+            c.out_hidden_size,
+            kernel_init=_dense_init(("vit_mlp", "embed")),
+            bias_init=_bias_init(("embed",)),
+            name="fc2",
+            **kw,
+        )(x)
+        return nn.with_logical_constraint(x, ("vit_tokens", "act_embed"))
+
+
+class VisionTower(nn.Module):
+    """The Qwen3-VL vision tower; instantiated as `visual/` and, in SpatialPoint, `depth_visual/`.
+
+    `apply({"params": p}, inputs)` → (merged `[M, O]`, deepstack `[K, M, O]`);
+    `apply({"params": p}, inputs, method="hidden_states")` → (last block output `[N, D]`, DeepStack block outputs
+    `[K, N, D]`). `inputs` is the dict of `vision_layout.vision_inputs` with `pixel_values`.
+    """
+
+    config: ModelConfig
+
+    def setup(self) -> None:
+        v, rt = self.config.vision, self.config.runtime
+        if v.hidden_act not in _ACTIVATIONS:
+            raise ValueError(f"vision_config.hidden_act = {v.hidden_act!r}; supported: {sorted(_ACTIVATIONS)}")
+        ds = v.deepstack_visual_indexes
+        if list(ds) != sorted(set(ds)):
+            raise ValueError(f"vision_config.deepstack_visual_indexes = {ds}: must be strictly increasing")
+        if v.head_dim % 4:
+            raise ValueError(f"vision head_dim = {v.head_dim}: the 2D rope needs a multiple of 4")
+        self._dtype = jnp.dtype(rt.dtype)
+        self._param_dtype = jnp.dtype(rt.param_dtype)
+        kw = dict(dtype=self._dtype, param_dtype=self._param_dtype)
+        self.patch_embed = nn.Dense(
+            v.hidden_size,
+            kernel_init=_dense_init(("vit_patch", "vit_embed")),
+            bias_init=_bias_init(("vit_embed",)),
+            **kw,
+        )
+        self.pos_embed = nn.Embed(
+            v.num_position_embeddings,
+            v.hidden_size,
+            embedding_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vit_pos", "vit_embed")),
+            dtype=jnp.float32,  # the bilinear sum is done in float32 (spec §1.3)
+            param_dtype=self._param_dtype,
+        )
+        self.blocks = layers.remat(_Block, rt.remat_policy, prevent_cse=False)(v, name="blocks", **kw)
+        self.merger = _PatchMerger(v, postshuffle=False, **kw)
+        if ds:
+            merger_stack = nn.vmap(
+                _PatchMerger,
+                variable_axes={"params": 0},
+                split_rngs={"params": True},
+                in_axes=0,
+                out_axes=0,
+                metadata_params={nn.PARTITION_NAME: "deepstack"},
+            )
+            self.deepstack_mergers = merger_stack(v, postshuffle=True, **kw)
+
+    def _rope(self, positions: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """positions `[N, 2]` (row, col) → cos, sin `[N, dv]` float32: angles `[rows | cols | rows | cols]`."""
+        v = self.config.vision
+        half = v.head_dim // 2
+        inv_freq = 1.0 / (v.rope_theta ** (jnp.arange(0, half, 2, dtype=jnp.float32) / half))  # [dv/4]
+        angles = positions.astype(jnp.float32)[:, :, None] * inv_freq  # [N, 2, dv/4]
+        angles = angles.reshape(positions.shape[0], half)
+        angles = jnp.concatenate([angles, angles], axis=-1)
+        return jnp.cos(angles), jnp.sin(angles)
+
+    def _run_blocks(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+        v, rt = self.config.vision, self.config.runtime
+        ds_layers = v.deepstack_visual_indexes
+        ds = jnp.zeros((len(ds_layers), *x.shape), x.dtype)
+        if rt.scan_layers or self.is_initializing():
+            scan = nn.scan(
+                lambda block, carry, layer, cos, sin, mask: _scan_body(block, carry, layer, cos, sin, mask, ds_layers),
+                variable_axes={"params": 0},
+                split_rngs={"params": True},
+                in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
+                length=v.depth,
+                metadata_params={nn.PARTITION_NAME: "layers"},
+            )
+            (x, ds), _ = scan(self.blocks, (x, ds), jnp.arange(v.depth), cos, sin, mask)
+            return x, ds
+        # Unscanned: slice the stacked tree layer by layer and apply an unbound block to each slice;
+        # prevent_cse keeps XLA from merging the remat recomputation away outside a loop.
+        block_cls = layers.remat(_Block, rt.remat_policy, prevent_cse=True)
+        block = block_cls(v, dtype=self._dtype, param_dtype=self._param_dtype, parent=None)
+        stacked = nn.meta.unbox(self.variables["params"]["blocks"])
+        outputs = []
+        for i in range(v.depth):
+            x = block.apply({"params": jax.tree.map(lambda a, i=i: a[i], stacked)}, x, cos, sin, mask)
+            if i in ds_layers:
+                outputs.append(x)
+        return x, (jnp.stack(outputs) if outputs else ds)
+
+    def hidden_states(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        """→ (last block output `[N, D]`, outputs of blocks `deepstack_visual_indexes` `[K, N, D]`)."""
+        pixels = inputs["pixel_values"]  # [N, C*Tp*p*p]
+        if pixels.ndim != 2 or pixels.shape[1] != self.config.vision.patch_dim:
+            raise ValueError(f"pixel_values: shape {pixels.shape}, expected [N, {self.config.vision.patch_dim}]")
+        x = self.patch_embed(pixels.astype(self._dtype))  # [N, D]
+        taps = self.pos_embed(inputs["pos_embed_index"])  # [N, 4, D] float32
+        pos = jnp.einsum("ntd,nt->nd", taps, inputs["pos_embed_weight"].astype(jnp.float32))
+        x = nn.with_logical_constraint(x + pos.astype(self._dtype), ("vit_tokens", "act_embed"))
+        cos, sin = self._rope(inputs["positions"])
+        segments = inputs["segment_ids"][None]  # [1, N]
+        return self._run_blocks(x, cos, sin, layers.segment_mask(segments, segments))
+
+    def __call__(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+        """→ (final merger output `[M, O]`, DeepStack merger outputs `[K, M, O]`)."""
+        x, ds = self.hidden_states(inputs)
+        merged = self.merger(x)
+        if not self.config.vision.deepstack_visual_indexes:
+            return merged, jnp.zeros((0, *merged.shape), merged.dtype)
+        return merged, self.deepstack_mergers(ds)
