@@ -1,0 +1,37 @@
+"""The CPU main job: a small SpatialPoint whose two stages and evaluation on a few hundred synthetic samples fit in
+about 15 minutes on 2 cores. The vocabulary stays Qwen's (151936 rows) because real token ids are used; logits are
+computed only at answer positions, so the wide vocabulary costs little beyond the embedding's optimiser state."""
+
+from __future__ import annotations
+
+import ml_collections
+from sp_jax.configs import common
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = common.base_config()
+    c.model.vision = {
+        "depth": 2,
+        "hidden_size": 64,
+        "num_heads": 2,
+        "intermediate_size": 128,
+        "out_hidden_size": 128,
+        "num_position_embeddings": 256,
+        "deepstack_visual_indexes": (0, 1),
+    }
+    c.model.text = {
+        "hidden_size": 128,
+        "intermediate_size": 256,
+        "num_hidden_layers": 4,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "head_dim": 32,
+        "mrope_section": (8, 4, 4),
+    }
+    c.model.tie_word_embeddings = True
+    c.data.update(seq_len=160, max_answer_tokens=48, image_size=128)
+    c.optim.update(lr=1e-3, warmup_frac=0.05, clip_norm=1.0, weight_decay=0.0)
+    c.stage1.update(num_steps=-1, epochs=2.0)
+    c.stage2.update(num_steps=-1, epochs=6.0)
+    c.train.update(batch_size=8, grad_accum=1, log_every=5, ckpt_every=100, keep=2, eval_every=0)
+    return common.apply_variants(c, arg)

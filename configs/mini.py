@@ -1,0 +1,36 @@
+"""Tiny SpatialPoint for tests: compiles and steps in seconds on CPU. Real Qwen vocabulary (token ids up to 151671)."""
+
+from __future__ import annotations
+
+import ml_collections
+from sp_jax.configs import common
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = common.base_config()
+    c.model.vision = {
+        "depth": 2,
+        "hidden_size": 32,
+        "num_heads": 2,
+        "intermediate_size": 64,
+        "out_hidden_size": 64,
+        "num_position_embeddings": 64,
+        "deepstack_visual_indexes": (0,),
+    }
+    c.model.text = {
+        "hidden_size": 64,
+        "intermediate_size": 128,
+        "num_hidden_layers": 2,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "head_dim": 16,
+        "mrope_section": (4, 2, 2),
+    }
+    c.model.tie_word_embeddings = True
+    c.data.update(seq_len=96, max_answer_tokens=24, image_size=64)
+    c.mesh.update(data=-1, fsdp=1, tensor=1)
+    c.optim.update(lr=3e-3, warmup_frac=0.05, clip_norm=1.0)
+    c.stage1.update(num_steps=20)
+    c.stage2.update(num_steps=20)
+    c.train.update(batch_size=8, grad_accum=1, log_every=1, ckpt_every=10, keep=2, async_checkpoint=False)
+    return common.apply_variants(c, arg)

@@ -1,0 +1,109 @@
+"""Training FLOPs (qwen3vl_spec §7.4) for MFU, the device peak FLOP/s, the metrics writer (JSONL + TensorBoard)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sp_jax.models.config import ModelConfig, VisionConfig
+
+# Dense bf16 peak per chip (vendor data sheets); used when the config gives no `train.peak_flops`.
+PEAK_FLOPS: dict[str, float] = {
+    "NVIDIA H100 80GB HBM3": 989e12,
+    "NVIDIA H200": 989e12,
+    "NVIDIA A100-SXM4-80GB": 312e12,
+    "NVIDIA A100-SXM4-40GB": 312e12,
+    "TPU v4": 275e12,
+    "TPU v5 lite": 197e12,
+    "TPU v5": 459e12,
+    "TPU v6 lite": 918e12,
+}
+
+
+def vision_forward_flops(v: VisionConfig, patches: int) -> float:
+    """Forward FLOPs of one tower on one image of `patches` patches (spec §7.4; attention within the image)."""
+    d, merged = v.hidden_size, 4 * v.hidden_size
+    per_patch = 2 * (v.depth * (4 * d * d + 2 * d * v.intermediate_size) + v.patch_dim * d)
+    per_patch += 2 * (1 + len(v.deepstack_visual_indexes)) * (merged * merged + merged * v.out_hidden_size) / 4
+    per_patch += 4 * v.depth * d * patches
+    return per_patch * patches
+
+
+def train_flops_per_step(
+    cfg: ModelConfig, batch_size: int, seq_len: int, max_answer_tokens: int, patches_per_image: int
+) -> float:
+    """Model FLOPs of one optimiser step (forward + backward = 3x forward) on `batch_size` padded samples.
+
+    Counts what the step computes: the decoder over all `seq_len` positions (causal attention: seq_len/2 keys on
+    average), the LM head only at the `max_answer_tokens` gathered positions, and one RGB image plus (when depth is
+    enabled) one depth image per sample through a tower. Frozen stage-1 weights are counted like trainable ones (the
+    usual MFU convention), so stage-1 MFU is an upper bound on work done.
+    """
+    t = cfg.text
+    nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
+    layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
+    lm = seq_len * (2 * t.num_hidden_layers * layer + 4 * t.num_hidden_layers * nh * hd * seq_len / 2)
+    head = max_answer_tokens * 2 * t.vocab_size * h
+    images = 2 if cfg.depth.enabled else 1
+    vision = images * vision_forward_flops(cfg.vision, patches_per_image)
+    return 3.0 * batch_size * (lm + head + vision)
+
+
+def measure_matmul_flops(n: int = 1024, repeats: int = 5) -> float:
+    """Achieved FLOP/s of a jitted fp32 `n x n` matmul on the default device (best of `repeats`)."""
+    x = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda a: a @ a)
+    f(x).block_until_ready()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f(x).block_until_ready()
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best
+
+
+def device_peak_flops(configured: float = 0.0) -> float:
+    """Peak FLOP/s of one device: the configured value, the data-sheet table, or (CPU, unknown chips) measured."""
+    if configured > 0:
+        return configured
+    kind = jax.devices()[0].device_kind
+    for name, flops in PEAK_FLOPS.items():
+        if kind.startswith(name):
+            return flops
+    # Simulated CPU devices share the host's cores: the measured matmul rate is the whole host's, split evenly.
+    return measure_matmul_flops() / jax.device_count()
+
+
+def to_host(metrics: dict[str, Any]) -> dict[str, float]:
+    return {k: float(np.asarray(v)) for k, v in metrics.items()}
+
+
+class MetricsWriter:
+    """One JSON line per logged step in `workdir/metrics.jsonl` (floats at full precision) and TensorBoard scalars."""
+
+    def __init__(self, workdir: str | Path, enabled: bool = True):
+        from tensorboardX import SummaryWriter  # heavy import, only on the logging process
+
+        self.enabled = enabled
+        self.path = Path(workdir) / "metrics.jsonl"
+        self._tb = SummaryWriter(str(Path(workdir) / "tensorboard")) if enabled else None
+        self._file = self.path.open("a") if enabled else None
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        self._file.write(json.dumps({"step": step, **metrics}) + "\n")  # json writes floats with repr: exact
+        self._file.flush()
+        for key, value in metrics.items():
+            self._tb.add_scalar(key, value, step)
+
+    def close(self) -> None:
+        if self.enabled:
+            self._file.close()
+            self._tb.close()

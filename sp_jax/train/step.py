@@ -1,0 +1,149 @@
+"""The jitted, sharded train step: gradient accumulation, answer-only cross-entropy, trainable-only gradients.
+
+The batch that reaches the step holds `grad_accum` micro-batches stacked on a new leading axis: every leaf is
+`[A, ...]` with the micro-batch's own layout behind it (`input_ids [A, B, T]`, `positions [A, 3, B, T]`, ...). The step
+scans over `A`, summing cross-entropy and token counts, and divides once at the end, so the loss is the token-weighted
+mean over the whole optimiser batch however it is split.
+
+Logits are computed only at supervised positions: each row's `loss_mask` positions are gathered (up to the static
+`max_answer_tokens`, checked on the host) from the final hidden states `[B, T, H]` into `[B, K, H]`, and only those go
+through the `[H, V]` LM head. With V = 151936 that head dominates a full-sequence step otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import flax
+import jax
+import jax.numpy as jnp
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from sp_jax.train.optim import Optimizer
+
+Batch = dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelFns:
+    """The two pure functions the step needs from a model, on the canonical parameter tree."""
+
+    hidden: Callable[[Any, Batch], jax.Array]  # (params, micro-batch) -> final-normed hidden states [B, T, H]
+    logits: Callable[[Any, jax.Array], jax.Array]  # (params, hidden [..., H]) -> logits [..., V]
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array  # int32 scalar: optimiser steps taken
+    params: Any
+    opt_state: Any
+
+
+def init_state(params: Any, opt: Optimizer) -> TrainState:
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt.tx.init(params))
+
+
+def state_shardings(abstract_state: TrainState, param_shardings: Any, opt: Optimizer, mesh: Mesh) -> TrainState:
+    """Shardings for every leaf of the state: optimiser moments follow their parameter, counters are replicated."""
+    replicated = NamedSharding(mesh, PartitionSpec())
+    masked = lambda x: isinstance(x, optax.MaskedNode)
+    opt_sh = optax.tree_map_params(
+        opt.tx,
+        lambda _, sharding: sharding,
+        abstract_state.opt_state,
+        param_shardings,
+        transform_non_params=lambda _: replicated,
+        is_leaf=masked,
+    )
+    # Keep partition's placeholders where a group holds no state, so the tree matches the state exactly.
+    opt_sh = jax.tree.map(lambda a, s: a if masked(a) else s, abstract_state.opt_state, opt_sh, is_leaf=masked)
+    return TrainState(step=replicated, params=param_shardings, opt_state=opt_sh)
+
+
+def gather_supervised(hidden: jax.Array, loss_mask: jax.Array, targets: jax.Array, k: int):
+    """The first `k` supervised positions of each row.
+
+    hidden [B, T, H], loss_mask [B, T], targets [B, T] -> hidden [B, K, H], targets [B, K], weights [B, K].
+    Rows with fewer than `k` supervised tokens are padded with weight 0 (the host rejects rows with more).
+    """
+    idx = jax.vmap(lambda m: jnp.nonzero(m > 0, size=k, fill_value=0)[0])(loss_mask)  # [B, K]
+    valid = jnp.arange(k)[None, :] < jnp.sum(loss_mask > 0, axis=1, keepdims=True)
+    h = jnp.take_along_axis(hidden, idx[..., None], axis=1)
+    t = jnp.take_along_axis(targets, idx, axis=1)
+    w = jnp.where(valid, jnp.take_along_axis(loss_mask, idx, axis=1), 0.0).astype(jnp.float32)
+    return h, t, w
+
+
+def loss_sums(fns: ModelFns, params: Any, batch: Batch, max_answer_tokens: int) -> tuple[jax.Array, dict]:
+    """Summed cross-entropy over supervised tokens of one micro-batch, with token and correct counts."""
+    hidden = fns.hidden(params, batch)
+    h, t, w = gather_supervised(hidden, batch["loss_mask"], batch["targets"], max_answer_tokens)
+    logits = fns.logits(params, h).astype(jnp.float32)  # [B, K, V]; CE in fp32 even under bf16 compute
+    ce = optax.softmax_cross_entropy_with_integer_labels(logits, t)
+    correct = (jnp.argmax(logits, axis=-1) == t).astype(jnp.float32)
+    return jnp.sum(ce * w), {"tokens": jnp.sum(w), "correct": jnp.sum(correct * w)}
+
+
+def make_train_step(
+    fns: ModelFns,
+    opt: Optimizer,
+    shardings: TrainState,
+    batch_shardings: Batch,
+    max_answer_tokens: int,
+) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
+    """`train_step(state, batch) -> (state, metrics)`, jitted with explicit shardings, donating `state`."""
+    trainable = opt.trainable
+    treedef = jax.tree.structure(trainable)
+    is_trainable = jax.tree.leaves(trainable)
+
+    def split(params):
+        pairs = list(zip(treedef.flatten_up_to(params), is_trainable, strict=True))
+        return [x for x, t in pairs if t], [x for x, t in pairs if not t]
+
+    def merge(train_leaves, frozen_leaves):
+        it_t, it_f = iter(train_leaves), iter(frozen_leaves)
+        return treedef.unflatten([next(it_t) if t else next(it_f) for t in is_trainable])
+
+    def step(state: TrainState, batch: Batch):
+        train_p, frozen_p = split(state.params)
+
+        def micro(acc, mb):
+            # Differentiate w.r.t. trainable leaves only: frozen weights get no gradient buffers at all.
+            (ce, aux), g = jax.value_and_grad(
+                lambda tp: loss_sums(fns, merge(tp, frozen_p), mb, max_answer_tokens), has_aux=True
+            )(train_p)
+            g_acc, ce_acc, aux_acc = acc
+            return (jax.tree.map(jnp.add, g_acc, g), ce_acc + ce, jax.tree.map(jnp.add, aux_acc, aux)), None
+
+        zeros = (
+            jax.tree.map(jnp.zeros_like, train_p),
+            jnp.zeros(()),
+            {"tokens": jnp.zeros(()), "correct": jnp.zeros(())},
+        )
+        (g_sum, ce_sum, aux), _ = jax.lax.scan(micro, zeros, batch)
+        n = jnp.maximum(aux["tokens"], 1.0)
+        train_g = [g / n for g in g_sum]
+        grads = merge(train_g, [jnp.zeros_like(x) for x in frozen_p])  # frozen zeros: set_to_zero ignores them
+        updates, opt_state = opt.tx.update(grads, state.opt_state, state.params)
+        new_train = [p + u.astype(p.dtype) for p, u in zip(train_p, split(updates)[0], strict=True)]
+        # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
+        params = merge(new_train, frozen_p)
+        metrics = {
+            "loss": ce_sum / n,
+            "token_accuracy": aux["correct"] / n,
+            "grad_norm": optax.tree.norm(train_g),
+            "tokens": aux["tokens"],
+            **{f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()},
+        }
+        return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    replicated = NamedSharding(jax.tree.leaves(shardings)[0].mesh, PartitionSpec())
+    return jax.jit(
+        step,
+        in_shardings=(shardings, batch_shardings),
+        out_shardings=(shardings, replicated),
+        donate_argnums=(0,),
+    )

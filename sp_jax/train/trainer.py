@@ -1,0 +1,302 @@
+"""The training loop: one stage of the two-stage recipe, resumable, on the configured mesh.
+
+`train(config, workdir)` runs `config.train.stage` to its last step and returns the final state and metrics. A workdir
+that already holds a checkpoint resumes exactly (state, optimiser, data position); a checkpoint of the other stage is
+refused. Stage 2 in a fresh workdir takes only the parameters of `config.train.init_from` (a stage-1 workdir).
+
+The host never waits on the step it just dispatched: metrics of step s are fetched after step s+1 is queued, so the
+device stays busy while the previous step is logged. Checkpoints are only written after their step's loss has been
+checked, so a NaN never reaches disk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import signal
+import threading
+import time
+import zlib
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from sp_jax import sharding
+from sp_jax.configs.common import model_config_from
+from sp_jax.train import checkpoint, metrics, optim
+from sp_jax.train.step import Batch, ModelFns, TrainState, init_state, make_train_step, state_shardings
+
+Hook = Callable[[int, TrainState], dict[str, float] | None]
+
+
+@dataclasses.dataclass(frozen=True)
+class Model:
+    """What the trainer needs from a model: a boxed init (logical axis names on every parameter) and the step fns."""
+
+    init: Callable[[jax.Array, Batch], Any]  # (rng, micro-batch) -> {"params": boxed tree}
+    fns: ModelFns
+
+
+@dataclasses.dataclass
+class Data:
+    """A checkpointable grain iterator of host micro-batches (this process's share) and the data set's size."""
+
+    iterator: Iterator[Batch]
+    num_records: int
+
+
+@dataclasses.dataclass
+class TrainResult:
+    state: TrainState
+    history: list[dict[str, float]]  # every logged step's metrics (as in metrics.jsonl), this invocation only
+    preempted: bool = False  # stopped early by SIGTERM (after saving)
+
+
+def maybe_initialize_distributed() -> None:
+    """`jax.distributed.initialize` when the environment describes a multi-process job (explicitly or via SLURM)."""
+    if jax.distributed.is_initialized():
+        return
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        jax.distributed.initialize(
+            coordinator_address=os.environ["JAX_COORDINATOR_ADDRESS"],
+            num_processes=int(os.environ["JAX_NUM_PROCESSES"]),
+            process_id=int(os.environ["JAX_PROCESS_ID"]),
+        )
+    elif int(os.environ.get("SLURM_NTASKS", "1")) > 1:
+        jax.distributed.initialize()  # cluster auto-detection
+
+
+def build_model(model_cfg: Any) -> Model:
+    from sp_jax.models.model import SpatialPoint  # noqa: PLC0415  (models import is heavy; only when training)
+
+    module = SpatialPoint(model_cfg)
+    fns = ModelFns(
+        hidden=lambda p, b: module.apply({"params": p}, b),
+        logits=lambda p, h: module.apply({"params": p}, h, method=SpatialPoint.lm_head),
+    )
+    return Model(init=lambda rng, b: module.init(rng, b), fns=fns)
+
+
+def build_data(config: ml_collections.ConfigDict, model_cfg: Any, micro_batch: int) -> Data:
+    from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
+
+    it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch, seed=config.train.seed)
+    return Data(iterator=it, num_records=n)
+
+
+def stage_steps(config: ml_collections.ConfigDict, num_records: int) -> int:
+    s = config[f"stage{config.train.stage}"]
+    if s.num_steps > 0:
+        return int(s.num_steps)
+    return max(1, math.ceil(s.epochs * num_records / config.train.batch_size))
+
+
+def _stacked_shardings(micro: Batch, mesh: jax.sharding.Mesh) -> Batch:
+    """Shardings of the `[A, ...]` accumulation stack: the micro-batch's sharding behind a replicated leading axis."""
+    return jax.tree.map(
+        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
+    )
+
+
+def check_batch(micro: Batch, config: ml_collections.ConfigDict, step: int) -> None:
+    """Host-side checks the jitted step cannot make: static length and supervised positions per row."""
+    seq_len, k = config.data.seq_len, config.data.max_answer_tokens
+    if micro["input_ids"].shape[1] != seq_len:
+        raise ValueError(
+            f"step {step}: batch sequence length {micro['input_ids'].shape[1]} != config.data.seq_len {seq_len}"
+        )
+    counts = (np.asarray(micro["loss_mask"]) > 0).sum(axis=1)
+    if counts.max(initial=0) > k:
+        row = int(counts.argmax())
+        raise ValueError(
+            f"step {step}: row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k}"
+        )
+
+
+class _Preemption:
+    """SIGTERM sets a flag the loop checks after each step (save, then return); the old handler is restored."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, lambda *_: setattr(self, "requested", True))
+        return self
+
+    def __exit__(self, *_):
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+
+
+def train(
+    config: ml_collections.ConfigDict,
+    workdir: str | Path,
+    *,
+    model: Model | None = None,
+    data: Data | None = None,
+    hooks: Sequence[Hook] = (),
+) -> TrainResult:
+    """Run stage `config.train.stage` in `workdir`. `model` / `data` default to the project's model and pipeline."""
+    maybe_initialize_distributed()
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    stage, tc = config.train.stage, config.train
+    if stage not in (1, 2):
+        raise ValueError(f"config.train.stage = {stage!r}; expected 1 or 2")
+    if stage == 1 and model_config_from(config).depth.input == "none":
+        raise ValueError("stage 1 trains only the depth tower, and this config is RGB-only (model.depth.input='none')")
+    if tc.batch_size % tc.grad_accum:
+        raise ValueError(f"config.train.batch_size {tc.batch_size} not divisible by grad_accum {tc.grad_accum}")
+    micro = tc.batch_size // tc.grad_accum
+    if micro % jax.process_count():
+        raise ValueError(f"micro-batch {micro} not divisible by {jax.process_count()} processes")
+    model_cfg = model_config_from(config)
+    model = model or build_model(model_cfg)
+    data = data or build_data(config, model_cfg, micro // jax.process_count())
+    total = stage_steps(config, data.num_records)
+    mesh = sharding.make_mesh(**config.mesh)
+    lead = jax.process_index() == 0
+
+    # Abstract init → shardings; nothing is materialised unsharded.
+    first = next(data.iterator)
+    boxed = jax.eval_shape(model.init, jax.random.key(tc.seed), first)["params"]
+    param_sh = sharding.param_shardings(boxed, mesh)
+    abstract_params = sharding.unbox(boxed)
+    opt = optim.make_optimizer(abstract_params, config.optim, config[f"stage{stage}"].groups, total)
+    if lead:
+        print(f"stage {stage}: {total} steps, parameter groups:\n{opt.table(abstract_params)}")
+    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), abstract_params)
+    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
+    target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, state_sh)
+
+    ckpt = checkpoint.Checkpointer(workdir / "checkpoints", keep=tc.keep, async_save=tc.async_checkpoint)
+    data_source_iter = data.iterator
+    saved_step = ckpt.latest_step()
+    if saved_step is not None:
+        saved_stage = ckpt.saved_config(saved_step)["train"]["stage"]
+        if saved_stage != stage:
+            raise ValueError(
+                f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
+                f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
+            )
+        state = ckpt.restore(target, data_source_iter, saved_step)  # also rewinds the iterator past `first`
+        first = None
+    else:
+        params = _initial_params(config, model, first, param_sh, target.params)
+        state = jax.jit(lambda p: init_state(p, opt), out_shardings=state_sh, donate_argnums=0)(params)
+
+    stacked_sh = None
+    step_fn = None
+    flops = None
+    peak = metrics.device_peak_flops(tc.peak_flops) * jax.device_count()
+    writer = metrics.MetricsWriter(workdir, enabled=lead)
+    history: list[dict[str, float]] = []
+    start = int(state.step)
+    pending: tuple[int, dict, dict] | None = None  # (step, device metrics, host stats) of the last dispatched step
+    last_done = time.perf_counter()
+    config_json = config.to_dict()
+
+    def flush(p) -> None:
+        nonlocal last_done
+        step, device_metrics, host = p
+        m = metrics.to_host(device_metrics)  # blocks until that step finished
+        now = time.perf_counter()
+        if not math.isfinite(m["loss"]):
+            raise FloatingPointError(
+                f"step {step}: non-finite loss {m['loss']}; stopping without saving (last checkpoint: "
+                f"{ckpt.latest_step()})"
+            )
+        dt = now - last_done
+        last_done = now
+        m.update(step_time=dt, tokens_per_s=host["tokens"] / dt, mfu=flops / dt / peak, batch_crc32=host["crc32"])
+        m["lr"] = next(v for k, v in m.items() if k.startswith("lr/"))
+        if step % tc.log_every == 0 or step == total:
+            writer.write(step, m)
+            history.append({"step": step, **m})
+            bar.set_postfix(loss=f"{m['loss']:.4f}", acc=f"{m['token_accuracy']:.3f}")
+
+    from tqdm import tqdm  # noqa: PLC0415
+
+    bar = tqdm(total=total, initial=start, disable=not lead, desc=f"stage {stage}", dynamic_ncols=True)
+    preempted = False
+    try:
+        with _Preemption() as preemption:
+            for step in range(start + 1, total + 1):
+                micros = [first] if first is not None else []
+                first = None
+                micros += [next(data_source_iter) for _ in range(tc.grad_accum - len(micros))]
+                for mb in micros:
+                    check_batch(mb, config, step)
+                batch = jax.tree.map(lambda *xs: np.stack(xs), *micros)
+                if step_fn is None:
+                    stacked_sh = _stacked_shardings(micros[0], mesh)
+                    step_fn = make_train_step(model.fns, opt, state_sh, stacked_sh, config.data.max_answer_tokens)
+                    flops = metrics.train_flops_per_step(
+                        model_cfg,
+                        tc.batch_size,
+                        config.data.seq_len,
+                        config.data.max_answer_tokens,
+                        (config.data.image_size // model_cfg.vision.patch_size) ** 2,
+                    )
+                global_batch = jax.tree.map(
+                    lambda x, s: jax.make_array_from_process_local_data(s, x), batch, stacked_sh
+                )
+                host = {
+                    "tokens": float(batch["attention_mask"].sum()) * jax.process_count(),
+                    "crc32": zlib.crc32(np.ascontiguousarray(batch["input_ids"]).tobytes()),
+                }
+                state, device_metrics = step_fn(state, global_batch)
+                if pending is not None:
+                    flush(pending)
+                pending = (step, device_metrics, host)
+                bar.update(1)
+                if hooks and tc.eval_every and step % tc.eval_every == 0:
+                    flush(pending)
+                    pending = None
+                    for hook in hooks:
+                        if result := hook(step, state):
+                            writer.write(step, result)
+                            history.append({"step": step, **result})
+                if step % tc.ckpt_every == 0 or step == total or preemption.requested:
+                    if pending is not None:
+                        flush(pending)  # the loss of the step being saved must be finite
+                        pending = None
+                    ckpt.save(step, state, data_source_iter, config_json)
+                if preemption.requested:
+                    preempted = True
+                    break
+            if pending is not None:
+                flush(pending)
+    finally:
+        ckpt.wait()
+        ckpt.close()
+        writer.close()
+        bar.close()
+    return TrainResult(state=state, history=history, preempted=preempted)
+
+
+def _initial_params(
+    config: ml_collections.ConfigDict, model: Model, first: Batch, param_sh: Any, target_params: Any
+) -> Any:
+    """Fresh parameters, placed straight into their shardings: stage-1 weights for stage 2, else random init."""
+    tc = config.train
+    if tc.stage == 2:
+        if not tc.init_from:
+            raise ValueError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
+        return checkpoint.restore_params(Path(tc.init_from) / "checkpoints", target_params)
+    if config.model.init:
+        from sp_jax.hf.checkpoint import load_hf_folder  # noqa: PLC0415
+
+        _, params = load_hf_folder(config.model.init, shardings=param_sh)
+        checkpoint.check_param_shapes(params, target_params, config.model.init)
+        return params
+    init = jax.jit(lambda rng, b: sharding.unbox(model.init(rng, b))["params"], out_shardings=param_sh)
+    return init(jax.random.key(tc.seed), first)
