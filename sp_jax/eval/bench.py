@@ -306,6 +306,12 @@ def _check_size(array: np.ndarray, q: Query, field: str, path: Path) -> np.ndarr
     return array
 
 
+def load_image(q: Query) -> np.ndarray:
+    """uint8 `[H, W, 3]` RGB of the query's image."""
+    with Image.open(q.image) as im:
+        return _check_size(np.asarray(im.convert("RGB")), q, "image", q.image)
+
+
 def load_mask(q: Query) -> np.ndarray:
     """bool `[H, W]`: pixel value > 127 (grayscale; colour masks are converted to luminance first)."""
     with Image.open(q.mask) as im:

@@ -40,6 +40,9 @@ class AirRules:
     distance_tol_m: float = 0.05
 
 
+PAPER_RULES = AirRules()
+
+
 @dataclass
 class PointResult:
     """One predicted point. `correct`: in the mask (touchable) or relation-correct and in free space (air)."""
@@ -190,7 +193,7 @@ class Scores:
     results: list[QueryResult]  # per query, bench order
 
 
-def score(bench: Sequence[Query], predictions: Mapping[str, str], rules: AirRules = AirRules()) -> Scores:
+def score(bench: Sequence[Query], predictions: Mapping[str, str], rules: AirRules = PAPER_RULES) -> Scores:
     """Score raw model texts `{id: text}` against a bench; queries without a prediction count as wrong."""
     results = [score_query(q, predictions.get(q.id), rules) for q in bench]
     metrics: dict[str, Any] = {}

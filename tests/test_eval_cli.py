@@ -1,0 +1,117 @@
+"""`sp-jax eval score` end to end, and `eval run`'s plumbing with a test-double generate_fn (no model)."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from sp_jax import cli, points
+from sp_jax.eval import bench, report
+from sp_jax.eval import run as run_lib
+
+
+@pytest.fixture
+def bench_file(tmp_path):
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)).save(tmp_path / "rgb.png")
+    mask = np.zeros((60, 80), bool)
+    mask[10:30, 20:50] = True
+    bench.save_mask(tmp_path / "mask.png", mask)
+    bench.save_depth(tmp_path / "depth.png", np.full((60, 80), 800, np.uint16))
+    touch = {"kind": "touchable", "image": "rgb.png", "image_size": [80, 60], "mask": "mask.png", "question": "q"}
+    objects = [
+        {"name": "cup", "box_min": [-0.05, -0.05, 0.95], "box_max": [0.05, 0.05, 1.05]},
+        {"name": "box", "box_min": [0.35, -0.05, 0.95], "box_max": [0.45, 0.05, 1.05]},
+    ]
+    air = {"kind": "air", "image": "rgb.png", "image_size": [80, 60], "intrinsics": [80.0, 80.0, 40.0, 30.0]}
+    air = {**air, "objects": objects, "question": "right of the cup"}
+    # Ground truth (0.2, 0, 1) m: x = 80 * 0.2 + 40 = 56 px -> u = 700; v = 500.
+    records = [
+        {"id": "t1", "category": "OAP", "depth_ref": "depth.png", "answer": "[(400, 300, 800)]", **touch},
+        {"id": "t2", "category": "SAL", "depth_ref": None, "answer": "[(300, 200, 800)]", **touch},
+        {"id": "a1", "subtype": "direction", "anchors": [0], "direction": [1, 0, 0],
+         "answer": "[(700, 500, 1000)]", **air},
+        {"id": "a2", "subtype": "between_offset", "anchors": [0, 1], "distance_from": 0, "distance_m": 0.2,
+         "answer": "[(700, 500, 1000)]", **air},
+    ]  # fmt: skip
+    path = tmp_path / "bench.jsonl"
+    bench.write_bench(path, records)
+    return path
+
+
+def _pred(tmp_path, records):
+    path = tmp_path / "pred.jsonl"
+    bench.write_jsonl(path, records)
+    return path
+
+
+def test_score_cli_ground_truth_is_perfect(bench_file, tmp_path, capsys):
+    queries = bench.load_bench(bench_file)
+    pred = _pred(tmp_path, [{"id": q.id, "text": q.answer} for q in queries])
+    out = tmp_path / "m" / "metrics.json"
+    assert cli.main(["eval", "score", "--bench", str(bench_file), "--pred", str(pred), "--out", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert m["touchable"]["overall"] == 1.0 and m["touchable"]["mae_z_mm"]["all"] == 0.0
+    assert (m["air"]["DirPt"], m["air"]["MetPt@5cm"], m["air"]["FullPt"]) == (1.0, 1.0, 1.0)
+    assert m["air"]["MeanErr_cm"] == pytest.approx(0.0, abs=1e-6)
+    assert m["missing"]["n"] == 0
+    printed = capsys.readouterr().out
+    assert "### Touchable points" in printed and "| DirPt | MetPt@5cm | FullPt | MeanErr (cm) |" in printed
+
+
+def test_score_cli_bad_input_exit_code(bench_file, tmp_path, capsys):
+    pred = _pred(tmp_path, [{"id": "nope", "text": "[(1, 2, 3)]"}])
+    assert cli.main(["eval", "score", "--bench", str(bench_file), "--pred", str(pred)]) == 2
+    assert "pred.jsonl:1: prediction id 'nope' is not in the bench" in capsys.readouterr().err
+
+
+def test_score_cli_reports_missing(bench_file, tmp_path, capsys):
+    pred = _pred(tmp_path, [{"id": "t1", "text": "[(400, 300, 800)]"}])
+    assert cli.main(["eval", "score", "--bench", str(bench_file), "--pred", str(pred)]) == 0
+    assert "**3 queries have no prediction** (scored as wrong): t2, a1, a2" in capsys.readouterr().out
+
+
+def test_run_plumbing_with_test_double(bench_file, tmp_path):
+    """TEST DOUBLE: a generate_fn that answers each query with its own ground truth, shifted for one query."""
+    calls = []
+
+    def fake_generate(queries):
+        calls.append([q.id for q in queries])
+        inputs = [run_lib.model_input(q) for q in queries]  # what a real model would receive
+        assert all(i.rgb.shape == (60, 80, 3) and i.rgb.dtype == np.uint8 for i in inputs)
+        assert [i.depth_mm is not None for i in inputs] == [q.id == "t1" for q in queries]
+        return ["[(10, 10, 800)]" if q.id == "t2" else q.answer for q in queries]
+
+    out = tmp_path / "run"
+    scores = run_lib.run(bench_file, fake_generate, out, batch_size=3)
+    assert calls == [["t1", "t2", "a1"], ["a2"]]
+    preds = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
+    assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"] and preds[1]["text"] == "[(10, 10, 800)]"
+    assert scores.metrics["touchable"]["by_category"] == {"OAP": 1.0, "SAL": 0.0}
+    assert json.loads((out / "metrics.json").read_text()) == json.loads(json.dumps(scores.metrics))
+    md = (out / "report.md").read_text()
+    assert "# Evaluation report" in md and "touchable_depth_error.png" in md
+    figures = sorted(p.name for p in (out / "figures").iterdir())
+    assert "touchable-OAP-t1.png" in figures and "air-between-a2.png" in figures and "air_distance_error.png" in figures
+    for name in figures:
+        with Image.open(out / "figures" / name) as im:
+            assert im.size[0] > 0 and name in md
+
+
+def test_run_rejects_a_generate_fn_with_wrong_count(bench_file, tmp_path):
+    with pytest.raises(RuntimeError, match="returned 1 values for 2 queries"):
+        run_lib.run(bench_file, lambda qs: ["[]"], tmp_path / "x", batch_size=2)
+
+
+def test_draw_query_marks_points(bench_file, tmp_path):
+    (q,) = [q for q in bench.load_bench(bench_file) if q.id == "t1"]
+    from sp_jax.eval import metrics
+
+    result = metrics.score_query(q, "[(400, 300, 800), (900, 900, 800)]", metrics.PAPER_RULES)
+    report.draw_query(result, tmp_path / "fig.png")
+    image = np.asarray(Image.open(tmp_path / "fig.png"))
+    x, y = points.from_uv(900, 900, 80, 60)
+    r = int(max(3.0, 0.012 * 80))
+    assert tuple(image[int(y) - r, int(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
+    assert image.shape == (60, 80, 3)
