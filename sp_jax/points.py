@@ -148,6 +148,19 @@ def to_uv(x: np.ndarray | float, y: np.ndarray | float, width: int, height: int)
     return u, v
 
 
+def uv_of_pixel(col: np.ndarray | int, row: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest `(u, v)` whose lookup (column floor(u·W/1000), row floor(v·H/1000)) reads pixel (col, row).
+
+    u = ceil(1000·col/W): exact for W, H <= 1000, where every pixel has such a u (to_uv's floor of a pixel's own
+    coordinate can land on the neighbour to the left). Use it to write ground-truth points that must hit a mask pixel.
+    """
+    col, row = np.asarray(col, dtype=np.int64), np.asarray(row, dtype=np.int64)
+    for name, c, size in (("col", col, width), ("row", row, height)):
+        if np.any((c < 0) | (c >= size)):
+            raise ValueError(f"{name} outside [0, {size}): {c[(c < 0) | (c >= size)].reshape(-1)[:5].tolist()}")
+    return -(-UV_RANGE * col // width), -(-UV_RANGE * row // height)
+
+
 def from_uv(u: np.ndarray | int, v: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """`(u, v)` -> pixel coordinates `(x, y)` = (u·W/1000, v·H/1000); lookups read column floor(x), row floor(y)."""
     return (np.asarray(u, dtype=np.float64) * width / UV_RANGE, np.asarray(v, dtype=np.float64) * height / UV_RANGE)

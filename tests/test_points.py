@@ -111,3 +111,17 @@ def test_uv_round_trip_is_exact(u, v, z, w, h):
     k = (0.8 * w, 0.8 * h, w / 2, h / 2)
     xyz = P.to_camera([(u, v, z)], (w, h), k)
     assert P.from_camera(xyz, (w, h), k).tolist() == [[u, v, z]]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 1000), st.integers(1, 1000), st.data())
+def test_uv_of_pixel_reads_back_the_same_pixel(w, h, data):
+    col, row = data.draw(st.integers(0, w - 1)), data.draw(st.integers(0, h - 1))
+    u, v = P.uv_of_pixel(col, row, w, h)
+    assert 0 <= u < 1000 and 0 <= v < 1000
+    assert ((u * w) // 1000, (v * h) // 1000) == (col, row)
+
+
+def test_uv_of_pixel_rejects_outside():
+    with pytest.raises(ValueError, match="col outside"):
+        P.uv_of_pixel(640, 0, 640, 480)
