@@ -1,0 +1,116 @@
+"""`sp-jax bench roboafford --src DIR --out DIR`: RoboAfford-Eval -> a touchable bench (`DIR/bench.jsonl`).
+
+Follows the benchmark's PROVENANCE.md: 338 queries in three categories (object affordance -> OAP, object reference
+-> OAR, spatial affordance -> SAL); the ground truth is the `mask` (the `answer` outlines are never scored); a mask
+pixel is valid when value / 255 > 0.5 (spatial masks are lossy JPEGs, so the threshold matters). Masks are written
+thresholded as {0, 255} PNGs and images copied, so the output folder is a self-contained bench. There is no depth map
+(`depth_ref: null`): only Acc2D is scored. The question keeps the instruction and drops the benchmark's answer-format
+sentence (it asks for normalised 2-tuples; our models answer in the (u, v, Z) format of DESIGN §3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from sp_jax.eval import bench as bench_lib
+
+CATEGORIES = {"object affordance": "OAP", "object reference": "OAR", "spatial affordance": "SAL"}
+ANNOTATIONS = "annotations_normxy.json"
+FORMAT_SENTENCE = " Your answer should be formatted"  # start of the benchmark's answer-format instructions
+
+
+def official_mask(path: str | Path) -> np.ndarray:
+    """bool `[H, W]`: grayscale value / 255 > 0.5 (the official rule, for PNG and JPG masks alike)."""
+    with Image.open(path) as im:
+        return np.asarray(im.convert("L"), dtype=np.float64) / 255.0 > 0.5
+
+
+def instruction(question: str) -> str:
+    """The question without the benchmark's answer-format sentence."""
+    cut = question.find(FORMAT_SENTENCE)
+    return (question if cut < 0 else question[:cut]).strip()
+
+
+def _entry(src: Path, i: int, e: Any) -> tuple[str, Path, Path, str]:
+    where = f"{src / ANNOTATIONS}[{i}]"
+    if not isinstance(e, dict):
+        raise bench_lib.BenchError(f"{where}: expected an object, got {type(e).__name__}")
+    for field in ("category", "question", "img", "mask"):
+        if not isinstance(e.get(field), str):
+            raise bench_lib.BenchError(f"{where}: missing or non-string field {field!r}")
+    if e["category"] not in CATEGORIES:
+        raise bench_lib.BenchError(f"{where}: field 'category': unknown {e['category']!r}, expected {list(CATEGORIES)}")
+    image, mask = src / "images" / e["img"], src / "masks" / e["mask"]
+    for field, path in (("img", image), ("mask", mask)):
+        if not path.is_file():
+            raise bench_lib.BenchError(f"{where}: field {field!r}: file not found: {path}")
+    return CATEGORIES[e["category"]], image, mask, e["question"]
+
+
+def convert(src: str | Path, out: str | Path) -> list[bench_lib.Query]:
+    """Writes `out/bench.jsonl`, `out/images/`, `out/masks/`; returns the validated queries."""
+    src, out = Path(src), Path(out)
+    ann_path = src / ANNOTATIONS
+    if not ann_path.is_file():
+        raise bench_lib.BenchError(f"{ann_path}: not found (is --src the roboafford_eval folder?)")
+    entries = json.loads(ann_path.read_text())
+    if not isinstance(entries, list):
+        raise bench_lib.BenchError(f"{ann_path}: expected a JSON list of queries")
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / "masks").mkdir(parents=True, exist_ok=True)
+    records, sizes = [], {}
+    for i, e in enumerate(entries):
+        category, image, mask_path, question = _entry(src, i, e)
+        if image.name not in sizes:
+            with Image.open(image) as im:
+                sizes[image.name] = im.size
+            shutil.copyfile(image, out / "images" / image.name)
+        w, h = sizes[image.name]
+        mask = official_mask(mask_path)
+        if mask.shape != (h, w):
+            raise bench_lib.BenchError(
+                f"{ann_path}[{i}]: field 'mask': {mask_path} is {mask.shape[1]}x{mask.shape[0]}, image is {w}x{h}"
+            )
+        mask_name = Path(e["mask"]).stem + ".png"
+        bench_lib.save_mask(out / "masks" / mask_name, mask)
+        records.append(
+            {
+                "id": f"roboafford-{i:03d}",
+                "kind": "touchable",
+                "category": category,
+                "image": f"images/{image.name}",
+                "image_size": [w, h],
+                "mask": f"masks/{mask_name}",
+                "depth_ref": None,
+                "question": instruction(question),
+                "source_mask": e["mask"],
+            }
+        )
+    return bench_lib.write_bench(out / "bench.jsonl", records)
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="sp-jax bench", description="convert a public benchmark to a bench file")
+    sub = parser.add_subparsers(dest="benchmark", required=True)
+    r = sub.add_parser("roboafford", help="RoboAfford-Eval (touchable points) -> DIR/bench.jsonl")
+    r.add_argument("--src", required=True, type=Path, help="the roboafford_eval folder (images/, masks/, annotations)")
+    r.add_argument("--out", required=True, type=Path)
+    args = parser.parse_args(argv)
+    try:
+        queries = convert(args.src, args.out)
+    except bench_lib.BenchError as e:
+        print(f"sp-jax bench: {e}", file=sys.stderr)
+        return 2
+    counts = {c: sum(q.category == c for q in queries) for c in CATEGORIES.values()}
+    print(
+        f"wrote {args.out / 'bench.jsonl'}: {len(queries)} queries " + ", ".join(f"{c} {n}" for c, n in counts.items())
+    )
+    return 0
