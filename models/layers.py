@@ -8,13 +8,10 @@ H head dim.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-Init = Callable[..., jax.Array]
 REMAT_POLICIES = ("none", "full", "dots", "dots_with_no_batch_dims")
 
 

@@ -1,17 +1,23 @@
 """Vision tower and its host-side layout against HF transformers' `Qwen3VLVisionModel` (tiny, fully random)."""
 
+import os
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
+import transformers
 from hf_reference import hf_vision_forward, hf_vision_to_params, tiny_config, tiny_hf_model
+from sp_jax.models.config import ModelConfig
 from sp_jax.models.vision import VisionTower
 from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
 from transformers import vision_utils
+from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionModel
 
 TOL = 1e-4
+REFERENCE_4B = "/work/shared/reference/qwen3vl_4b_instruct/config.json"
 CONFIG = tiny_config()
 
 
@@ -207,3 +213,18 @@ def test_tower_rejects_bad_config_and_inputs(params):
         VisionTower(tiny_config(vision={"hidden_act": "relu"})).apply({"params": params}, inputs)
     with pytest.raises(ValueError, match=r"pixel_values: shape \(4, 768\), expected \[N, 1536\]"):
         VisionTower(CONFIG).apply({"params": params}, {**inputs, "pixel_values": np.zeros((4, 768), np.float32)})
+
+
+@pytest.mark.skipif(not os.path.exists(REFERENCE_4B), reason="Qwen3-VL-4B reference config.json absent")
+def test_real_4b_tower_shapes_match_hf():
+    """The 4B tower (eval_shape, nothing allocated) has exactly HF's parameter count: 415,347,712."""
+    config = ModelConfig.from_json(REFERENCE_4B)
+    grid = np.array([[1, 2, 2]])
+    inputs = vision_inputs(grid, config.vision, pixel_values=np.zeros((4, config.vision.patch_dim), np.float32))
+    shapes = nn.meta.unbox(jax.eval_shape(VisionTower(config).init, jax.random.key(0), inputs))["params"]
+    with torch.device("meta"):
+        hf = Qwen3VLVisionModel(transformers.Qwen3VLConfig(**config.to_hf_dict()).vision_config)
+    n_hf = sum(p.numel() for p in hf.parameters())
+    assert sum(x.size for x in jax.tree.leaves(shapes)) == n_hf == 415_347_712
+    assert shapes["blocks"]["attn"]["qkv"]["kernel"].shape == (24, 1024, 3, 16, 64)
+    assert shapes["deepstack_mergers"]["fc2"]["kernel"].shape == (3, 4096, 2560)
