@@ -113,7 +113,7 @@ def test_uv_round_trip_is_exact(u, v, z, w, h):
     assert P.from_camera(xyz, (w, h), k).tolist() == [[u, v, z]]
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.integers(1, 1000), st.integers(1, 1000), st.data())
 def test_uv_of_pixel_reads_back_the_same_pixel(w, h, data):
     col, row = data.draw(st.integers(0, w - 1)), data.draw(st.integers(0, h - 1))

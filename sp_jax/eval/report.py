@@ -114,7 +114,9 @@ def draw_query(result: QueryResult, path: str | Path) -> None:
         u, v = p.uvz[0], p.uvz[1]
         if 0 <= u < points.UV_RANGE and 0 <= v < points.UV_RANGE:  # out-of-range predictions cannot be drawn
             _mark(draw, _pixel_of((u, v), q.image_size), _GREEN if p.correct else _RED, r, "circle")
-    draw.text((4, 4), f"{q.id} [{q.subtype or q.category}] score {result.score:.2f}", fill=(255, 255, 255))
+    label = f"{q.id} [{q.subtype or q.category}] score {result.score:.2f}"
+    draw.rectangle(draw.textbbox((4, 4), label), fill=(0, 0, 0))  # readable on any image
+    draw.text((4, 4), label, fill=(255, 255, 255))
     image.save(path)
 
 
