@@ -20,6 +20,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from sp_jax.models.config import ModelConfig
+from sp_jax.models.model import SpatialPointModel
+from sp_jax.models.text import KVCache
+
 Array = jax.Array
 
 
@@ -127,3 +131,55 @@ def decode_loop(
 
     n, tokens, *_ = jax.lax.while_loop(cond, body, (jnp.int32(1), tokens, tok, done, cache, rng))
     return tokens, n
+
+
+def generate(
+    params: dict[str, Any],
+    batch: dict[str, Any],
+    rope_deltas: Array,
+    rng: Array,
+    *,
+    config: ModelConfig,
+    max_new_tokens: int,
+    eos_ids: tuple[int, ...],
+    pad_id: int,
+    sampling: SamplingConfig = SamplingConfig(),
+) -> tuple[Array, Array]:
+    """Prefill a left-padded prompt batch and decode up to `max_new_tokens`; jit with the keyword args static
+    (`generate_jit`).
+
+    Args:
+      params: the model parameters (plain tree).
+      batch: the batch contract (`input_ids`, `attention_mask`, `positions` and optionally `rgb`); the last column
+        must be a real token of every row.
+      rope_deltas: [B, 1] from `input_pipeline.positions.rope_index`.
+      rng: PRNG key for sampling.
+
+    Returns:
+      (new tokens [B, max_new_tokens] int32, number of columns filled []), as `decode_loop`.
+    """
+    model = SpatialPointModel(config)
+    b, t = batch["input_ids"].shape
+    # The last new token is never fed back, so the cache needs T + max_new_tokens - 1 slots.
+    cache = KVCache.init(config, b, t + max_new_tokens - 1, jnp.dtype(config.runtime.dtype))
+    variables = {"params": params}
+    first, cache = model.apply(variables, batch, cache, method="prefill")
+    lengths = jnp.sum(batch["attention_mask"] != 0, axis=-1).astype(jnp.int32)
+
+    def step(tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
+        return model.apply(variables, tokens, jnp.broadcast_to(positions, (3, b)), cache, method="decode_step")
+
+    return decode_loop(
+        step,
+        first,
+        cache,
+        lengths + rope_deltas[:, 0].astype(jnp.int32),
+        rng,
+        max_new_tokens=max_new_tokens,
+        eos_ids=eos_ids,
+        pad_id=pad_id,
+        sampling=sampling,
+    )
+
+
+generate_jit = jax.jit(generate, static_argnames=("config", "max_new_tokens", "eos_ids", "pad_id", "sampling"))

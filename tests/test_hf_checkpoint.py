@@ -226,16 +226,18 @@ def test_loads_straight_into_target_shardings(untied):
 def test_failed_save_leaves_previous_folder(tied, tmp_path):
     config, _, folder = tied
     _, params = checkpoint.load_hf_folder(folder)
-    out = checkpoint.save_hf_folder(config, params, tmp_path / "export", extra_files={"notes.txt": b"v1"})
-    assert (out / "notes.txt").read_bytes() == b"v1"
+    notes = lambda text: lambda folder: (folder / "notes.txt").write_text(text)
+    out = checkpoint.save_hf_folder(config, params, tmp_path / "export", write_extra=notes("v1"))
+    assert (out / "notes.txt").read_text() == "v1"
     broken = jax.tree.map(lambda x: x, params)
     broken["language_model"]["norm"]["scale"] = np.ones(3, np.float32)
     with pytest.raises(ValueError, match=r"params/language_model/norm/scale has shape \[3\], expected \[64\]"):
-        checkpoint.save_hf_folder(config, broken, out)
-    assert (out / "notes.txt").read_bytes() == b"v1" and (out / "model.safetensors").exists()
+        checkpoint.save_hf_folder(config, broken, out, write_extra=notes("v2"))
+    assert (out / "notes.txt").read_text() == "v1" and (out / "model.safetensors").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["export"]
-    with pytest.raises(ValueError, match="reserved"):
-        checkpoint.save_hf_folder(config, params, out, extra_files={"config.json": b"{}"})
+    clobber = lambda folder: (folder / "config.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"write_extra created \['config\.json'\]"):
+        checkpoint.save_hf_folder(config, params, out, write_extra=clobber)
 
 
 def test_sp_jax_folder_round_trip(tied, tmp_path):

@@ -23,7 +23,7 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,7 @@ from sp_jax.models.config import ModelConfig, VisionConfig
 
 INDEX_NAME = "model.safetensors.index.json"
 SINGLE_NAME = "model.safetensors"
-# Files a folder writer owns; `extra_files` may not overwrite them.
+# Files save_hf_folder writes itself; `write_extra` may not create them.
 _RESERVED = ("config.json", "generation_config.json", INDEX_NAME, SINGLE_NAME)
 
 
@@ -371,31 +371,28 @@ def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _write_extra_files(folder: Path, extra_files: Mapping[str, bytes | str | os.PathLike] | None) -> None:
-    for name, content in (extra_files or {}).items():
-        if name in _RESERVED or name.endswith(".safetensors") or "/" in name:
-            raise ValueError(f"extra file name {name!r} is reserved or not a plain file name")
-        if isinstance(content, bytes):
-            (folder / name).write_bytes(content)
-        else:
-            shutil.copyfile(content, folder / name)
-
-
 def save_hf_folder(
     config: ModelConfig,
     params: Mapping[str, Any],
     path: str | os.PathLike,
     max_shard_bytes: int = 5 * 2**30,
     dtype: Any = None,
-    extra_files: Mapping[str, bytes | str | os.PathLike] | None = None,
+    generation_config: Mapping[str, Any] | None = None,
+    write_extra: Callable[[Path], None] | None = None,
 ) -> Path:
     """params → an HF folder (`config.json`, `generation_config.json`, safetensors shards + index), atomically.
 
-    `dtype` casts on the way out (None keeps the params' dtype). `extra_files` maps file names to bytes or to a
-    source file (tokenizer / processor files); they land in the same atomic write.
+    `dtype` casts on the way out (None keeps the params' dtype). `generation_config` replaces the default
+    `generation_config_dict(config)`. `write_extra(folder)` adds files (tokenizer, processor configs, e.g.
+    `sp_jax.tokenizer.save_tokenizer_files`) inside the same atomic write; it may not create the files written here.
     """
     specs = tensor_specs(config)
     with atomic_folder(path) as tmp:
+        if write_extra is not None:
+            write_extra(tmp)
+            clash = sorted(p.name for p in tmp.iterdir() if p.name in _RESERVED or p.name.endswith(".safetensors"))
+            if clash:
+                raise ValueError(f"write_extra created {clash}, which save_hf_folder writes itself")
         shards: list[dict[str, np.ndarray]] = [{}]
         size, total = 0, 0
         written: list[Path] = []
@@ -426,8 +423,8 @@ def save_hf_folder(
             index = {"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))}
             (tmp / INDEX_NAME).write_text(json.dumps(index, indent=2) + "\n")
         (tmp / "config.json").write_text(json.dumps(config.to_hf_dict(), indent=2) + "\n")
-        (tmp / "generation_config.json").write_text(json.dumps(generation_config_dict(config), indent=2) + "\n")
-        _write_extra_files(tmp, extra_files)
+        gen = generation_config_dict(config) if generation_config is None else dict(generation_config)
+        (tmp / "generation_config.json").write_text(json.dumps(gen, indent=2) + "\n")
     return Path(path)
 
 
@@ -438,11 +435,21 @@ def is_sp_jax_folder(path: str | os.PathLike) -> bool:
     return (Path(path) / "params").is_dir() and (Path(path) / "config.json").exists()
 
 
-def save_sp_jax_folder(config: ModelConfig, params: Mapping[str, Any], path: str | os.PathLike) -> Path:
-    """params → `path/config.json` + an orbax checkpoint `path/params`, atomically."""
+def save_sp_jax_folder(
+    config: ModelConfig,
+    params: Mapping[str, Any],
+    path: str | os.PathLike,
+    write_extra: Callable[[Path], None] | None = None,
+) -> Path:
+    """params → `path/config.json` + an orbax checkpoint `path/params`, atomically (`write_extra` as in
+    `save_hf_folder`)."""
     import orbax.checkpoint as ocp
 
     with atomic_folder(path) as tmp:
+        if write_extra is not None:
+            write_extra(tmp)
+            if (tmp / "config.json").exists() or (tmp / "params").exists():
+                raise ValueError("write_extra created config.json or params/, which save_sp_jax_folder writes itself")
         (tmp / "config.json").write_text(json.dumps(config.to_hf_dict(), indent=2) + "\n")
         with ocp.StandardCheckpointer() as ckptr:
             ckptr.save((tmp / "params").absolute(), dict(params))

@@ -1,0 +1,226 @@
+"""`hf.from_pretrained(path)`: a Qwen3-VL model object for people coming from HF transformers.
+
+    model = hf.from_pretrained(path)                    # an HF Qwen3-VL folder or an sp-jax folder
+    logits = model.logits(**processor_outputs)          # numpy float32 [B, T, V]
+    ids = model.generate(**processor_outputs, max_new_tokens=32)   # numpy [B, T + new], like HF generate
+    model.save_pretrained(out_dir)                      # an HF folder stock transformers loads
+
+Inputs are exactly what HF's `Qwen3VLProcessor(..., return_tensors="np")` returns: `input_ids` / `attention_mask`
+[B, T], `pixel_values` [N, 1536] (all images' patches, merge-block-major) and `image_grid_thw` [n, 3];
+`mm_token_type_ids` is accepted and checked. They are validated on the host (grids against pixel rows, image pad
+tokens against the grids), M-RoPE positions come from `input_pipeline.positions.rope_index` and the patch metadata
+from `models.vision_layout.vision_inputs`.
+
+Shapes are bucketed so repeated calls reuse compiled programs: the sequence is padded to a bucket (on the right for
+`logits`, where padding is its own attention segment; on the left for `generate`, which needs the prompt's last
+column to be real), the patches to a bucket of whole merge blocks; the padding is cut off the results.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sp_jax import generate as gen
+from sp_jax import sharding
+from sp_jax.hf import checkpoint
+from sp_jax.input_pipeline.positions import rope_index, token_types
+from sp_jax.models.config import ModelConfig
+from sp_jax.models.model import SpatialPointModel, init_params
+from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
+
+
+def bucket(n: int, minimum: int = 16) -> int:
+    """Round `n` up to a compile bucket: 4 buckets per power of two (<= 25% padding), at least `minimum`."""
+    if n <= minimum:
+        return minimum
+    step = 2 ** max(n.bit_length() - 3, 0)
+    return -(-n // step) * step
+
+
+class Model:
+    """Parameters + config of one Qwen3-VL model, with HF-style `logits` / `generate` / `save_pretrained`."""
+
+    def __init__(
+        self,
+        config: ModelConfig,
+        params: dict[str, Any],
+        generation_config: dict[str, Any] | None = None,
+        mesh: jax.sharding.Mesh | None = None,
+    ):
+        self.config = config
+        self.params = params
+        self.generation_config = dict(generation_config or checkpoint.generation_config_dict(config))
+        self.mesh = mesh
+        module = SpatialPointModel(config)
+        self._logits_fn = jax.jit(
+            lambda p, batch: module.apply({"params": p}, module.apply({"params": p}, batch), method="logits")
+        )
+
+    # --- host-side inputs ------------------------------------------------------------------------------------------
+
+    def _prepare(
+        self,
+        input_ids: Any,
+        attention_mask: Any,
+        pixel_values: Any,
+        image_grid_thw: Any,
+        mm_token_type_ids: Any,
+        pad_side: str,
+    ) -> tuple[dict[str, Any], np.ndarray, int]:
+        """→ (batch with bucketed T and patches, rope deltas [B, 1], number of columns added on `pad_side`)."""
+        cfg = self.config
+        ids = np.asarray(input_ids)
+        if ids.ndim != 2 or not np.issubdtype(ids.dtype, np.integer):
+            raise ValueError(f"input_ids: expected an integer array [B, T], got {ids.dtype} {ids.shape}")
+        if ids.min() < 0 or ids.max() >= cfg.text.vocab_size:
+            raise ValueError(f"input_ids: ids must lie in [0, vocab_size={cfg.text.vocab_size})")
+        mask = np.ones_like(ids) if attention_mask is None else np.asarray(attention_mask)
+        if mask.shape != ids.shape:
+            raise ValueError(f"attention_mask {mask.shape} does not match input_ids {ids.shape}")
+        if not np.isin(mask, (0, 1)).all():
+            raise ValueError("attention_mask: values must be 0 (padding) or 1")
+        types = token_types(ids, cfg)
+        if mm_token_type_ids is not None and not np.array_equal(np.asarray(mm_token_type_ids), types):
+            raise ValueError("mm_token_type_ids disagrees with the image/video pad tokens of input_ids")
+        if (types[mask == 0] != 0).any():
+            raise ValueError("input_ids: image/video pad tokens at padding positions (attention_mask 0)")
+        if (types == 2).any():
+            raise ValueError("input_ids: <|video_pad|> tokens given, but video inputs are not supported")
+        n_pads = int((ids == cfg.image_token_id).sum())
+        grid = None
+        if (pixel_values is None) != (image_grid_thw is None):
+            raise ValueError("pixel_values and image_grid_thw must be given together")
+        if image_grid_thw is not None:
+            grid = np.asarray(image_grid_thw).reshape(-1, 3) if np.size(image_grid_thw) else np.zeros((0, 3), int)
+            pixel_values = np.asarray(pixel_values, np.float32)
+            check_pixel_values(pixel_values, grid, cfg.vision)
+            n_merged = int(merged_token_counts(grid, cfg.vision).sum())
+        else:
+            n_merged = 0
+        if n_pads != n_merged:
+            raise ValueError(
+                f"input_ids has {n_pads} <|image_pad|> tokens (id {cfg.image_token_id}) but image_grid_thw "
+                f"{[] if grid is None else grid.tolist()} gives {n_merged} merged image tokens"
+            )
+        positions, deltas = rope_index(
+            ids, types, image_grid_thw=grid, attention_mask=mask, spatial_merge_size=cfg.vision.spatial_merge_size
+        )
+        b, t = ids.shape
+        extra = bucket(t) - t
+        pad = [(0, 0), (extra, 0)] if pad_side == "left" else [(0, 0), (0, extra)]
+        batch: dict[str, Any] = {
+            "input_ids": np.pad(ids.astype(np.int32), pad, constant_values=cfg.text.bos_token_id),
+            "attention_mask": np.pad(mask.astype(np.int32), pad),
+            "positions": np.pad(positions, [(0, 0), *pad]),
+        }
+        if grid is not None and len(grid):
+            n = int(pixel_values.shape[0])
+            batch["rgb"] = vision_inputs(grid, cfg.vision, pad_patches_to=bucket(n), pixel_values=pixel_values)
+        return batch, deltas, extra
+
+    def _put(self, batch: dict[str, Any]) -> dict[str, Any]:
+        if self.mesh is None:
+            return jax.device_put(batch)
+        return jax.device_put(batch, jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec()))
+
+    # --- public API ------------------------------------------------------------------------------------------------
+
+    def logits(
+        self,
+        input_ids: Any,
+        attention_mask: Any = None,
+        pixel_values: Any = None,
+        image_grid_thw: Any = None,
+        mm_token_type_ids: Any = None,
+    ) -> np.ndarray:
+        """float32 logits [B, T, V], as HF `Qwen3VLForConditionalGeneration(...).logits` (padding rows included)."""
+        batch, _, extra = self._prepare(
+            input_ids, attention_mask, pixel_values, image_grid_thw, mm_token_type_ids, "right"
+        )
+        out = self._logits_fn(self.params, self._put(batch))
+        t = batch["input_ids"].shape[1] - extra
+        return np.asarray(out[:, :t], np.float32)
+
+    def generate(
+        self,
+        input_ids: Any,
+        attention_mask: Any = None,
+        pixel_values: Any = None,
+        image_grid_thw: Any = None,
+        mm_token_type_ids: Any = None,
+        max_new_tokens: int = 32,
+        do_sample: bool = False,
+        temperature: float = 1.0,
+        top_k: int = 0,
+        top_p: float = 1.0,
+        seed: int = 0,
+        eos_token_id: int | list[int] | None = None,
+        pad_token_id: int | None = None,
+    ) -> np.ndarray:
+        """Token ids [B, T + new] like HF `generate`: the prompt (left padded) followed by the new tokens, rows that
+        stopped early padded with `pad_token_id`; the new part is as long as the longest row (<= max_new_tokens).
+
+        eos / pad ids default to the folder's `generation_config.json` (else the config's eos); sampling settings
+        follow HF's names (`PAPER_SAMPLING` in `sp_jax.generate` holds the paper's).
+        """
+        if max_new_tokens < 1:
+            raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+        ids = np.asarray(input_ids)
+        mask = np.ones_like(ids) if attention_mask is None else np.asarray(attention_mask)
+        if mask.ndim == 2 and mask.shape == ids.shape and (mask[:, -1] == 0).any():
+            raise ValueError("generate expects left padding: the last column of attention_mask must be 1 in every row")
+        eos = self.generation_config.get("eos_token_id", self.config.text.eos_token_id)
+        eos = eos if eos_token_id is None else eos_token_id
+        eos_ids = tuple(int(e) for e in (eos if isinstance(eos, list | tuple) else [eos]))
+        pad = self.generation_config.get("pad_token_id", eos_ids[0]) if pad_token_id is None else pad_token_id
+        sampling = gen.SamplingConfig(do_sample, temperature, top_k, top_p)
+        batch, deltas, extra = self._prepare(ids, mask, pixel_values, image_grid_thw, mm_token_type_ids, "left")
+        tokens, length = gen.generate_jit(
+            self.params,
+            self._put(batch),
+            jnp.asarray(deltas),
+            jax.random.key(seed),
+            config=self.config,
+            max_new_tokens=int(max_new_tokens),
+            eos_ids=eos_ids,
+            pad_id=int(pad),
+            sampling=sampling,
+        )
+        new = np.asarray(tokens)[:, : int(length)]
+        return np.concatenate([ids.astype(new.dtype), new], axis=1)
+
+    def save_pretrained(self, path: str | os.PathLike, **kwargs: Any) -> Path:
+        """An HF folder (see `checkpoint.save_hf_folder` for `max_shard_bytes`, `dtype`, `write_extra`)."""
+        return checkpoint.save_hf_folder(
+            self.config, self.params, path, generation_config=self.generation_config, **kwargs
+        )
+
+
+def from_pretrained(
+    path: str | os.PathLike,
+    dtype: Any = jnp.float32,
+    mesh: jax.sharding.Mesh | None = None,
+) -> Model:
+    """Load an HF Qwen3-VL folder (or an sp-jax folder). With `mesh`, parameters land sharded by the logical-axis
+    rules of `sp_jax.sharding` (each tensor placed straight into its shards)."""
+    folder = Path(path)
+    shardings = None
+    if mesh is not None:
+        config = ModelConfig.from_json(folder)
+        abstract = jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
+        shardings = sharding.param_shardings(abstract, mesh)
+    if checkpoint.is_sp_jax_folder(folder):
+        config, params = checkpoint.load_sp_jax_folder(folder, shardings)
+        params = jax.tree.map(lambda x: x.astype(dtype), params)
+    else:
+        config, params = checkpoint.load_hf_folder(folder, shardings, dtype)
+    gen_file = folder / "generation_config.json"
+    generation_config = json.loads(gen_file.read_text()) if gen_file.exists() else None
+    return Model(config, params, generation_config, mesh)

@@ -1,0 +1,104 @@
+"""`sp-jax convert IN_DIR OUT_DIR --to hf|sp-jax`: between HF Qwen3-VL folders and sp-jax folders.
+
+Formats (the input's is detected):
+  * hf:     `config.json` + safetensors shards (+ index) + `generation_config.json`, as transformers writes them.
+  * sp-jax: `config.json` (the same HF config) + `params/`, an orbax checkpoint of the canonical parameter tree
+            (docs/architecture.md), restorable onto any mesh with target shardings.
+Every other file of the input folder (tokenizer, chat template, processor configs, `generation_config.json`) is copied
+to the output unchanged, so a round trip HF → sp-jax → HF gives back the same folder. `--add-tokenizer` writes the
+packaged Qwen3-VL tokenizer and processor files when the input has none. Tensors are converted one at a time; the
+output folder appears only once complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from sp_jax.hf import checkpoint
+
+# Files each format writes itself; everything else in the input folder is carried over.
+_OWN = re.compile(r"^(config\.json|params|model\.safetensors\.index\.json|.*\.safetensors)$")
+
+
+def _size(text: str) -> int:
+    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([KMG]?)B?", text.strip().upper())
+    if not m:
+        raise argparse.ArgumentTypeError(f"--max-shard-size {text!r}: expected e.g. 5GB, 500MB, 200KB")
+    return int(float(m.group(1)) * {"": 1, "K": 2**10, "M": 2**20, "G": 2**30}[m.group(2)])
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="sp-jax convert", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
+    )
+    p.add_argument("in_dir", type=Path, help="an HF Qwen3-VL folder or an sp-jax folder")
+    p.add_argument("out_dir", type=Path, help="the folder to write (replaced atomically if it exists)")
+    p.add_argument("--to", required=True, choices=("hf", "sp-jax"), help="output format")
+    p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"), help="dtype of the written tensors")
+    p.add_argument("--max-shard-size", type=_size, default="5GB", help="hf output: largest safetensors shard")
+    p.add_argument("--add-tokenizer", action="store_true", help="write the packaged Qwen3-VL tokenizer/processor files")
+    return p
+
+
+def _side_files(folder: Path, exclude: tuple[str, ...] = ()) -> list[Path]:
+    return sorted(
+        p for p in folder.iterdir() if not _OWN.match(p.name) and not p.name.startswith(".") and p.name not in exclude
+    )
+
+
+def convert(
+    in_dir: Path,
+    out_dir: Path,
+    to: str,
+    dtype: str = "float32",
+    max_shard_bytes: int = 5 * 2**30,
+    add_tokenizer: bool = False,
+) -> Path:
+    """Convert `in_dir` (either format) into `out_dir` in format `to` ('hf' or 'sp-jax')."""
+    if not in_dir.is_dir():
+        raise FileNotFoundError(f"{in_dir}: not a folder")
+    if out_dir.exists() and in_dir.resolve() == out_dir.resolve():
+        raise ValueError(f"{in_dir}: input and output folders must differ")
+    target = jnp.dtype(dtype)
+    if checkpoint.is_sp_jax_folder(in_dir):
+        config, params = checkpoint.load_sp_jax_folder(in_dir)
+        params = jax.tree.map(lambda x: x.astype(target), params)
+    else:
+        config, params = checkpoint.load_hf_folder(in_dir, dtype=target)
+    # The HF writer renders generation_config.json itself (from the input's, when there is one).
+    gen_file = in_dir / "generation_config.json"
+    side = _side_files(in_dir, exclude=("generation_config.json",) if to == "hf" else ())
+
+    def write_extra(dst: Path) -> None:
+        if add_tokenizer:
+            from sp_jax import tokenizer
+
+            tokenizer.save_tokenizer_files(dst)
+        for f in side:
+            (shutil.copytree if f.is_dir() else shutil.copyfile)(f, dst / f.name)
+
+    if to == "hf":
+        gen = json.loads(gen_file.read_text()) if gen_file.exists() else None
+        return checkpoint.save_hf_folder(
+            config, params, out_dir, max_shard_bytes, generation_config=gen, write_extra=write_extra
+        )
+    return checkpoint.save_sp_jax_folder(config, params, out_dir, write_extra=write_extra)
+
+
+def main(argv: list[str]) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        out = convert(args.in_dir, args.out_dir, args.to, args.dtype, args.max_shard_size, args.add_tokenizer)
+    except (OSError, ValueError) as e:
+        print(f"sp-jax convert: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.to} folder {out}")
+    return 0
