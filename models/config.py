@@ -60,6 +60,13 @@ class VisionConfig:
         bad = [i for i in self.deepstack_visual_indexes if not 0 <= i < self.depth]
         if bad:
             raise ValueError(f"vision_config.deepstack_visual_indexes {bad} outside [0, depth={self.depth})")
+        if list(self.deepstack_visual_indexes) != sorted(set(self.deepstack_visual_indexes)):
+            raise ValueError(f"vision_config.deepstack_visual_indexes {self.deepstack_visual_indexes} must be increasing")
+        if self.head_dim % 4:
+            raise ValueError(f"vision_config: head_dim {self.head_dim} must be a multiple of 4 (2D rope)")
+        side = int(round(self.num_position_embeddings**0.5))
+        if side * side != self.num_position_embeddings:
+            raise ValueError(f"vision_config.num_position_embeddings {self.num_position_embeddings} is not a square")
 
 
 @dataclasses.dataclass(frozen=True)
