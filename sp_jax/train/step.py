@@ -87,15 +87,12 @@ def loss_sums(fns: ModelFns, params: Any, batch: Batch, max_answer_tokens: int) 
     return jnp.sum(ce * w), {"tokens": jnp.sum(w), "correct": jnp.sum(correct * w)}
 
 
-def make_train_step(
-    fns: ModelFns,
-    opt: Optimizer,
-    shardings: TrainState,
-    batch_shardings: Batch,
-    max_answer_tokens: int,
-) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
-    """`train_step(state, batch) -> (state, metrics)`, jitted with explicit shardings, donating `state`."""
-    trainable = opt.trainable
+def accumulated_grads(fns: ModelFns, trainable: Any, max_answer_tokens: int) -> Callable:
+    """`grads(params, batch) -> (grads, metrics)` over the `[A, ...]` micro-batch stack.
+
+    Gradients are taken w.r.t. trainable leaves only (frozen weights get no gradient buffers at all) and returned as
+    a full tree with zeros at frozen leaves; they are the token-weighted mean over the whole stack.
+    """
     treedef = jax.tree.structure(trainable)
     is_trainable = jax.tree.leaves(trainable)
 
@@ -107,37 +104,48 @@ def make_train_step(
         it_t, it_f = iter(train_leaves), iter(frozen_leaves)
         return treedef.unflatten([next(it_t) if t else next(it_f) for t in is_trainable])
 
-    def step(state: TrainState, batch: Batch):
-        train_p, frozen_p = split(state.params)
+    def grads(params: Any, batch: Batch):
+        train_p, frozen_p = split(params)
 
         def micro(acc, mb):
-            # Differentiate w.r.t. trainable leaves only: frozen weights get no gradient buffers at all.
             (ce, aux), g = jax.value_and_grad(
                 lambda tp: loss_sums(fns, merge(tp, frozen_p), mb, max_answer_tokens), has_aux=True
             )(train_p)
             g_acc, ce_acc, aux_acc = acc
             return (jax.tree.map(jnp.add, g_acc, g), ce_acc + ce, jax.tree.map(jnp.add, aux_acc, aux)), None
 
-        zeros = (
-            jax.tree.map(jnp.zeros_like, train_p),
-            jnp.zeros(()),
-            {"tokens": jnp.zeros(()), "correct": jnp.zeros(())},
-        )
-        (g_sum, ce_sum, aux), _ = jax.lax.scan(micro, zeros, batch)
+        zeros = jnp.zeros((), jnp.float32)
+        init = (jax.tree.map(jnp.zeros_like, train_p), zeros, {"tokens": zeros, "correct": zeros})
+        (g_sum, ce_sum, aux), _ = jax.lax.scan(micro, init, batch)
         n = jnp.maximum(aux["tokens"], 1.0)
         train_g = [g / n for g in g_sum]
-        grads = merge(train_g, [jnp.zeros_like(x) for x in frozen_p])  # frozen zeros: set_to_zero ignores them
-        updates, opt_state = opt.tx.update(grads, state.opt_state, state.params)
-        new_train = [p + u.astype(p.dtype) for p, u in zip(train_p, split(updates)[0], strict=True)]
-        # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
-        params = merge(new_train, frozen_p)
         metrics = {
             "loss": ce_sum / n,
             "token_accuracy": aux["correct"] / n,
             "grad_norm": optax.tree.norm(train_g),
             "tokens": aux["tokens"],
-            **{f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()},
         }
+        return merge(train_g, [jnp.zeros_like(x) for x in frozen_p]), metrics
+
+    return grads
+
+
+def make_train_step(
+    fns: ModelFns,
+    opt: Optimizer,
+    shardings: TrainState,
+    batch_shardings: Batch,
+    max_answer_tokens: int,
+) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
+    """`train_step(state, batch) -> (state, metrics)`, jitted with explicit shardings, donating `state`."""
+    grads_fn = accumulated_grads(fns, opt.trainable, max_answer_tokens)
+
+    def step(state: TrainState, batch: Batch):
+        grads, metrics = grads_fn(state.params, batch)
+        updates, opt_state = opt.tx.update(grads, state.opt_state, state.params)
+        # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
+        params = jax.tree.map(lambda p, u, t: p + u.astype(p.dtype) if t else p, state.params, updates, opt.trainable)
+        metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     replicated = NamedSharding(jax.tree.leaves(shardings)[0].mesh, PartitionSpec())

@@ -1,0 +1,195 @@
+"""The sharded train step on 8 simulated devices, on a small Linen model with the canonical top-level groups.
+
+The step only sees `ModelFns` (hidden states + LM head), so its semantics (frozen groups, accumulation, sharding,
+answer-only loss) are tested here on a model that compiles in a second; test_trainer.py runs the real SpatialPoint.
+"""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.sharding import NamedSharding, PartitionSpec
+
+from sp_jax import sharding
+from sp_jax.configs import common
+from sp_jax.train import metrics, optim
+from sp_jax.train import step as st
+
+V, H, P, C = 512, 32, 4, 12  # vocab, width, patches per image, patch dim
+box = nn.with_logical_partitioning
+OPTIM = dict(lr=1e-2, warmup_frac=0.0, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0)
+
+
+class Tower(nn.Module):
+    @nn.compact
+    def __call__(self, pixels):  # [B*P, C] packed -> [B, 1, H] one feature per sample
+        w = self.param("kernel", box(nn.initializers.normal(0.3), ("vit_patch", "vit_embed")), (C, H))
+        return jnp.tanh(pixels @ w).reshape(-1, P, H).mean(1)[:, None]
+
+
+class Toy(nn.Module):
+    @nn.compact
+    def __call__(self, batch):
+        emb = self.param("embedding", box(nn.initializers.normal(1.0), ("vocab", "embed")), (V, H))
+        h = emb[batch["input_ids"]] + Tower(name="visual")(batch["rgb"]["pixel_values"])
+        h = h + Tower(name="depth_visual")(batch["depth"]["pixel_values"])
+        w = self.param("mlp", box(nn.initializers.normal(0.2), ("embed", "mlp")), (H, 4 * H))
+        return h + jnp.tanh(h @ w) @ w.T
+
+    def lm_head(self, h):
+        return h @ self.variables["params"]["embedding"].T
+
+
+MODEL = Toy()
+FNS = st.ModelFns(
+    hidden=lambda p, b: MODEL.apply({"params": p}, b),
+    logits=lambda p, h: MODEL.apply({"params": p}, h, method=Toy.lm_head),
+)
+
+
+def micro_batch(seed, b=8, t=16):
+    r = np.random.default_rng(seed)
+    ids = r.integers(0, V, (b, t)).astype(np.int32)
+    loss_mask = np.zeros((b, t), np.float32)
+    for i in range(b):  # a different answer length per row
+        loss_mask[i, t - 3 - i % 4 : t - 1] = 1
+    return {
+        "input_ids": ids,
+        "attention_mask": np.ones((b, t), np.int32),
+        "positions": np.broadcast_to(np.arange(t, dtype=np.int32), (3, b, t)).copy(),
+        "rgb": {"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
+        "depth": {"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
+        "loss_mask": loss_mask,
+        "targets": np.roll(ids, -1, axis=1),
+    }
+
+
+def stack(*micros):
+    return jax.tree.map(lambda *xs: np.stack(xs), *micros)
+
+
+def setup(mesh, rules, total_steps=10):
+    b = micro_batch(0)
+    boxed = jax.eval_shape(MODEL.init, jax.random.key(0), b)["params"]
+    psh = sharding.param_shardings(boxed, mesh)
+    params = jax.jit(lambda: sharding.unbox(MODEL.init(jax.random.key(0), b))["params"], out_shardings=psh)()
+    opt = optim.make_optimizer(params, OPTIM, rules, total_steps)
+    abstract = jax.eval_shape(lambda p: st.init_state(p, opt), params)
+    ssh = st.state_shardings(abstract, psh, opt, mesh)
+    state = jax.jit(lambda p: st.init_state(p, opt), out_shardings=ssh)(params)
+    bsh = jax.tree.map(lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(b, mesh))
+    return opt, state, ssh, bsh
+
+
+def host(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def run_steps(mesh, rules, n=3):
+    opt, state, ssh, bsh = setup(mesh, rules)
+    before = host(state.params)
+    fn = st.make_train_step(FNS, opt, ssh, bsh, max_answer_tokens=8)
+    history = []
+    for i in range(n):
+        state, m = fn(state, jax.device_put(stack(micro_batch(i)), bsh))
+        history.append(metrics.to_host(m))
+    return before, state, history
+
+
+def test_gather_supervised_matches_numpy():
+    b = micro_batch(3)
+    hidden = np.random.default_rng(1).normal(size=(8, 16, H)).astype(np.float32)
+    h, t, w = st.gather_supervised(jnp.asarray(hidden), jnp.asarray(b["loss_mask"]), jnp.asarray(b["targets"]), k=6)
+    for row in range(8):
+        (idx,) = np.nonzero(b["loss_mask"][row])
+        n = len(idx)
+        np.testing.assert_array_equal(np.asarray(h[row, :n]), hidden[row, idx])
+        np.testing.assert_array_equal(np.asarray(t[row, :n]), b["targets"][row, idx])
+        np.testing.assert_array_equal(np.asarray(w[row]), (np.arange(6) < n).astype(np.float32))
+
+
+def test_loss_is_answer_only_cross_entropy():
+    b = micro_batch(0)
+    opt, state, _, _ = setup(sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), common.STAGE2)
+    grads_fn = st.accumulated_grads(FNS, opt.trainable, max_answer_tokens=8)
+    _, m = grads_fn(state.params, stack(b))
+    logits = np.asarray(MODEL.apply({"params": state.params}, b, method=lambda mdl, x: mdl.lm_head(mdl(x))))
+    logp = (
+        logits
+        - np.log(np.exp(logits - logits.max(-1, keepdims=True)).sum(-1, keepdims=True))
+        - logits.max(-1)[..., None]
+    )
+    nll = -np.take_along_axis(logp, b["targets"][..., None], -1)[..., 0]
+    mask = b["loss_mask"]
+    assert float(m["loss"]) == pytest.approx((nll * mask).sum() / mask.sum(), rel=1e-5)
+    assert float(m["tokens"]) == mask.sum()
+
+
+def test_stage1_moves_only_the_depth_tower():
+    before, state, history = run_steps(sharding.make_mesh(2, 2, 2), common.STAGE1_DUAL)
+    after = host(state.params)
+    assert not np.array_equal(before["depth_visual"]["kernel"], after["depth_visual"]["kernel"])
+    for path, a, b in zip(optim.flat_paths(before), jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
+        if not path.startswith("depth_visual/"):
+            assert np.array_equal(a, b), path  # bit-identical
+    moments = [x for x in jax.tree.leaves(state.opt_state) if x.ndim > 0]
+    assert sum(x.size for x in moments) == 2 * before["depth_visual"]["kernel"].size
+    assert history[-1]["loss"] < history[0]["loss"]
+    assert history[0]["lr/depth_tower"] == pytest.approx(10 * OPTIM["lr"])
+
+
+def test_stage2_moves_everything():
+    before, state, _ = run_steps(sharding.make_mesh(2, 2, 2), common.STAGE2)
+    for path, a, b in zip(
+        optim.flat_paths(before), jax.tree.leaves(before), jax.tree.leaves(host(state.params)), strict=True
+    ):
+        assert not np.array_equal(a, b), path
+
+
+def test_sharded_step_equals_single_device():
+    batch = stack(micro_batch(0), micro_batch(1))  # grad_accum 2
+    results = []
+    for mesh in (sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), sharding.make_mesh(2, 2, 2)):
+        opt, state, ssh, bsh = setup(mesh, common.STAGE2)
+        grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, 8), in_shardings=(ssh.params, bsh))
+        g, m = grads_fn(state.params, jax.device_put(batch, bsh))
+        fn = st.make_train_step(FNS, opt, ssh, bsh, max_answer_tokens=8)
+        state, m2 = fn(state, jax.device_put(batch, bsh))
+        results.append((host(g), metrics.to_host(m), host(state.params)))
+    (g1, m1, p1), (g8, m8, p8) = results
+    assert m1["loss"] == pytest.approx(m8["loss"], abs=1e-5)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), g1, g8)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), p1, p8)
+
+
+def test_grad_accumulation_equals_one_big_batch():
+    mesh = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
+    opt, state, _, _ = setup(mesh, common.STAGE2)
+    grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, 8))
+    big = micro_batch(5, b=8)
+    # Split the way the pipeline emits micro-batches: positions on axis 1, packed vision patches per sample.
+    halves = [
+        {
+            **{k: big[k][lo : lo + 4] for k in ("input_ids", "attention_mask", "loss_mask", "targets")},
+            "positions": big["positions"][:, lo : lo + 4],
+            "rgb": {"pixel_values": big["rgb"]["pixel_values"][lo * P : (lo + 4) * P]},
+            "depth": {"pixel_values": big["depth"]["pixel_values"][lo * P : (lo + 4) * P]},
+        }
+        for lo in (0, 4)
+    ]
+    g1, m1 = grads_fn(state.params, stack(big))
+    g2, m2 = grads_fn(state.params, stack(*halves))
+    assert float(m1["loss"]) == pytest.approx(float(m2["loss"]), rel=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(g1), host(g2))
+
+
+def test_fsdp8_state_bytes_per_device_from_compiled_step():
+    mesh = sharding.make_mesh(1, 8, 1)
+    opt, state, ssh, bsh = setup(mesh, common.STAGE2)
+    batch = jax.device_put(stack(micro_batch(0)), bsh)
+    compiled = st.make_train_step(FNS, opt, ssh, bsh, 8).lower(state, batch).compile()
+    batch_bytes = sum(x.addressable_shards[0].data.nbytes for x in jax.tree.leaves(batch))
+    per_device = compiled.memory_analysis().argument_size_in_bytes - batch_bytes
+    unsharded = sum(x.nbytes for x in jax.tree.leaves(host(state)))
+    assert per_device <= 1.1 * unsharded / 8, (per_device, unsharded)
