@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from sp_jax.input_pipeline import tfds_builder
 
 from sp_jax.data_engine import cli
 from sp_jax.data_engine import report as rep
 from sp_jax.data_engine.frames import rle_decode
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval import metrics
+from sp_jax.input_pipeline import tfds_builder
 
 
 def test_synth_writes_tfds_splits_and_a_perfectly_scored_bench(tmp_path, capsys):

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+
 from sp_jax.input_pipeline import tfds_builder as tb
 
 
