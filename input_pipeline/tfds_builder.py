@@ -78,7 +78,9 @@ def samples_source(samples: Sequence[dict]) -> SplitSource:
 def png_bytes(image: np.ndarray) -> bytes:
     """PNG-encode uint8 [H, W] / [H, W, 3] or uint16 [H, W] (16-bit greyscale)."""
     buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="PNG")
+    # zlib level 1: a frame is encoded once per QA sample, and level 1 is ~3x faster than PIL's default 6 for ~30%
+    # larger files (lossless either way).
+    Image.fromarray(image).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
 
 
