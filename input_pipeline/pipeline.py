@@ -18,6 +18,7 @@ from typing import Any
 
 import grain
 import ml_collections
+
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.input_pipeline import tfds_builder
 from sp_jax.models.config import ModelConfig, VisionConfig

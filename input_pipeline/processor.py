@@ -23,13 +23,13 @@ from typing import Any, Literal
 
 import numpy as np
 from PIL import Image
-from sp_jax.input_pipeline import positions as positions_lib
-from sp_jax.models import vision_layout
-from sp_jax.models.config import ModelConfig, VisionConfig
 from transformers import PreTrainedTokenizerBase
 
 from sp_jax import depth as depth_lib
 from sp_jax import tokenizer as tokenizer_lib
+from sp_jax.input_pipeline import positions as positions_lib
+from sp_jax.models import vision_layout
+from sp_jax.models.config import ModelConfig, VisionConfig
 
 IM_END = "<|im_end|>"
 

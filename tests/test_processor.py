@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from sp_jax.input_pipeline import processor as proc
-from sp_jax.models.config import ModelConfig
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel
 
 from sp_jax import depth as depth_lib
 from sp_jax import tokenizer as tk
+from sp_jax.input_pipeline import processor as proc
+from sp_jax.models.config import ModelConfig
 
 RGBD = Path(__file__).resolve().parents[2] / "shared/data/rgbd"
 RGB_ONLY = ModelConfig()
