@@ -115,3 +115,41 @@ def test_draw_query_marks_points(bench_file, tmp_path):
     r = int(max(3.0, 0.012 * 80))
     assert tuple(image[int(y) - r, int(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
     assert image.shape == (60, 80, 3)
+
+
+@pytest.mark.slow
+def test_model_adapter_end_to_end(bench_file, tmp_path):
+    """The real adapter (Processor + collate + generate_jit + decode) on a tiny random Qwen3-VL with the Qwen vocab.
+
+    Slow (~100 s on 2 shared cores: initialising a 151936-row embedding and compiling prefill + decode).
+    """
+    import jax
+    from flax import linen as nn
+    from hf_reference import tiny_config
+
+    from sp_jax import tokenizer
+    from sp_jax.generate import SamplingConfig
+    from sp_jax.hf.api import Model
+    from sp_jax.input_pipeline.processor import ProcessorConfig
+    from sp_jax.models.config import ModelConfig
+    from sp_jax.models.model import init_params
+
+    d = ModelConfig()  # the real Qwen3-VL token ids, so the bundled tokenizer matches
+    ids = {
+        k: getattr(d, k) for k in ("image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id")
+    }
+    text = {"vocab_size": d.text.vocab_size, "bos_token_id": d.text.bos_token_id, "eos_token_id": d.text.eos_token_id}
+    depth = {k: getattr(d.depth, k) for k in ("start_token_id", "end_token_id", "pad_token_id")}
+    cfg = tiny_config(text=text, depth=depth, **ids)
+    model = Model(cfg, nn.unbox(init_params(cfg, jax.random.key(0))))
+    fn = run_lib.generate_fn_for(
+        model,
+        tokenizer.load_tokenizer(),
+        SamplingConfig(do_sample=False),
+        4,
+        processor_config=ProcessorConfig((64, 64)),
+    )
+    scores = run_lib.run(bench_file, fn, tmp_path / "out", batch_size=2)
+    preds = [json.loads(line) for line in (tmp_path / "out" / "predictions.jsonl").read_text().splitlines()]
+    assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"] and all(isinstance(p["text"], str) for p in preds)
+    assert set(scores.metrics) == {"touchable", "air", "missing"}

@@ -38,25 +38,70 @@ def model_input(q: Query) -> ModelInput:
     return ModelInput(bench_lib.load_image(q), depth, q.question, q.intrinsics)
 
 
-def model_generate_fn(model_dir: str | Path, sampling: Any, max_new_tokens: int, seed: int = 0) -> GenerateFn:
-    """Adapter: `hf.from_pretrained(model_dir)` -> GenerateFn.
-
-    It calls `model.generate_batch(inputs: list[ModelInput], sampling=SamplingConfig, max_new_tokens=int, seed=int)
-    -> list[str]` (the decoded answers, special tokens stripped), the batched counterpart of `model.predict`.
-    """
-    from sp_jax import hf  # the model stack is only needed here, not for scoring
+def model_generate_fn(
+    model_dir: str | Path, sampling: Any, max_new_tokens: int, seed: int = 0, processor_config: Any = None
+) -> GenerateFn:
+    """`hf.from_pretrained(model_dir)` with the folder's tokenizer (else the bundled Qwen3 one) -> `generate_fn_for`."""
+    from sp_jax import hf, tokenizer  # the model stack is only needed here, not for scoring
 
     model = hf.from_pretrained(model_dir)
-    if not hasattr(model, "generate_batch"):
-        raise RuntimeError(f"{type(model).__name__} from {model_dir} has no generate_batch(inputs, sampling=...)")
-    state = {"seed": seed}
+    has_tokenizer = any((Path(model_dir) / f).is_file() for f in ("tokenizer.json", "tokenizer_config.json"))
+    tok = tokenizer.load_tokenizer(model_dir if has_tokenizer else None)
+    return generate_fn_for(model, tok, sampling, max_new_tokens, seed, processor_config)
+
+
+def generate_fn_for(
+    model: Any, tok: Any, sampling: Any, max_new_tokens: int, seed: int = 0, processor_config: Any = None
+) -> GenerateFn:
+    """Adapter from an `hf.Model` to a GenerateFn: the input pipeline's `Processor` + left-padded `collate` + the
+    jitted decode loop (`generate.generate_jit`), decoded with `tok` (special tokens skipped).
+
+    Depth goes to the model only when its config has a depth input; an RGB-only model ignores the bench's depth.
+    Shapes are bucketed (`hf.api.bucket`) so batches reuse compiled programs.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from sp_jax import generate as gen
+    from sp_jax.hf.api import bucket
+    from sp_jax.input_pipeline import processor as proc
+
+    processor = proc.Processor(model.config, processor_config or proc.ProcessorConfig(), tok)
+    eos = model.generation_config.get("eos_token_id", model.config.text.eos_token_id)
+    eos_ids = tuple(int(e) for e in (eos if isinstance(eos, list | tuple) else [eos]))
+    pad_id = int(model.generation_config.get("pad_token_id", processor.pad_id))
+    key = [jax.random.key(seed)]
 
     def generate(queries: Sequence[Query]) -> list[str]:
-        texts = model.generate_batch(
-            [model_input(q) for q in queries], sampling=sampling, max_new_tokens=max_new_tokens, seed=state["seed"]
+        examples = []
+        for q in queries:
+            x = model_input(q)
+            depth = x.depth_mm if processor.depth_enabled else None
+            examples.append(processor(x.rgb, depth, x.instruction, intrinsics=x.intrinsics))
+        n_patches = sum(len(e["rgb"]["pixel_values"]) for e in examples)
+        batch = proc.collate(
+            examples,
+            model.config.vision,
+            pad_to_length=bucket(max(len(e["input_ids"]) for e in examples)),
+            pad_patches_to=bucket(n_patches),
+            padding_side="left",
+            pad_token_id=processor.pad_id,
         )
-        state["seed"] += 1  # a fresh sampling key per batch, reproducible from `seed`
-        return list(texts)
+        batch = {k: batch[k] for k in ("input_ids", "attention_mask", "positions", "rgb", "depth") if k in batch}
+        deltas = jnp.asarray([[e["rope_delta"]] for e in examples], jnp.int32)
+        key[0], sub = jax.random.split(key[0])  # a fresh sampling key per batch, reproducible from `seed`
+        tokens, length = gen.generate_jit(
+            model.params,
+            jax.device_put(batch),
+            deltas,
+            sub,
+            config=model.config,
+            max_new_tokens=max_new_tokens,
+            eos_ids=eos_ids,
+            pad_id=pad_id,
+            sampling=sampling,
+        )
+        return tok.batch_decode(np.asarray(tokens)[:, : int(length)], skip_special_tokens=True)
 
     return generate
 
