@@ -94,7 +94,7 @@ def score_touchable(q: Query, parsed: points.ParseResult) -> list[PointResult]:
             ref = int(depth[row, col])
             result.z_err_mm, result.z_ref_invalid = (float(abs(z - ref)), False) if ref > 0 else (None, True)
         out.append(result)
-    return out + [PointResult(t, False) for t in parsed.out_of_range]  # outside the image: misses
+    return out + [PointResult(t, False) for t in parsed.out_of_range]  # outside the image / impossible Z: misses
 
 
 def score_air(q: Query, parsed: points.ParseResult, rules: AirRules) -> list[PointResult]:
