@@ -24,11 +24,19 @@ def hf_to_params(hf, config):
     return {"visual": hf_vision_to_params(hf, config), **hf_language_model_to_params(hf, config)}
 
 
-@pytest.fixture(scope="module", params=[True, False], ids=["tied", "untied"])
-def reference(request):
-    config = CONFIG.replace(tie_word_embeddings=request.param)
-    hf = tiny_hf_model(config, seed=3)
-    return config, hf, hf_to_params(hf, config)
+@pytest.fixture(scope="module")
+def references():
+    """tied → (config, HF model, converted params), built on first use and shared by the module."""
+    cache = {}
+
+    def get(tied: bool):
+        if tied not in cache:
+            config = CONFIG.replace(tie_word_embeddings=tied)
+            hf = tiny_hf_model(config, seed=3)
+            cache[tied] = config, hf, hf_to_params(hf, config)
+        return cache[tied]
+
+    return get
 
 
 def make_inputs(samples, config, pad_patches_to=None, pad_side="left", seed=0):
@@ -82,21 +90,37 @@ def forward_logits(config, params, batch):
     return np.asarray(fwd(params, batch))
 
 
+# (samples, pad_patches_to, pad side); padded patches must be dropped, left and right padding both match HF.
 CASES = {
-    "one_image": ([[("text", 3), ("image", (4, 6)), ("text", 4)]], None),
-    "two_images_of_different_sizes": ([[("text", 2), ("image", (4, 4)), ("image", (6, 4)), ("text", 3)]], 64),
-    "batch_of_two_with_padding": (
+    "one_image": ([[("text", 3), ("image", (4, 6)), ("text", 4)]], None, "left"),
+    "two_images_of_different_sizes": ([[("text", 2), ("image", (4, 4)), ("image", (6, 4)), ("text", 3)]], 64, "left"),
+    "batch_of_two_left_padded": (
         [[("text", 2), ("image", (4, 6)), ("text", 5)], [("text", 1), ("image", (2, 4)), ("text", 2)]],
         48,
+        "left",
+    ),
+    "batch_of_two_right_padded": (
+        [[("text", 1), ("image", (2, 2)), ("text", 2)], [("text", 3), ("image", (4, 4)), ("text", 3)]],
+        None,
+        "right",
     ),
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
-def test_logits_match_hf(reference, case):
-    config, hf, params = reference
-    samples, pad_to = CASES[case]
-    batch, hf_kwargs, _ = make_inputs(samples, config, pad_patches_to=pad_to)
+# Every case with one head; each head with single images, two images and padding (compiles are the cost here).
+@pytest.mark.parametrize(
+    "case, tied",
+    [
+        ("one_image", True),
+        ("two_images_of_different_sizes", False),
+        ("batch_of_two_left_padded", True),
+        ("batch_of_two_right_padded", False),
+    ],
+)
+def test_logits_match_hf(references, case, tied):
+    config, hf, params = references(tied)
+    samples, pad_to, side = CASES[case]
+    batch, hf_kwargs, _ = make_inputs(samples, config, pad_patches_to=pad_to, pad_side=side)
     ours = forward_logits(config, params, batch)
     with torch.no_grad():
         ref = hf(**hf_kwargs).logits.numpy()
@@ -106,8 +130,8 @@ def test_logits_match_hf(reference, case):
     assert diff < 1e-4
 
 
-def test_prefill_and_decode_steps_equal_the_full_forward(reference):
-    config, _, params = reference
+def test_prefill_and_decode_steps_equal_the_full_forward(references):
+    config, _, params = references(False)
     samples = [[("text", 2), ("image", (4, 6)), ("text", 6)], [("text", 1), ("image", (2, 4)), ("text", 4)]]
     batch, _, deltas = make_inputs(samples, config, pad_patches_to=48)
     full = forward_logits(config, params, batch)

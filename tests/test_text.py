@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import flax
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from hf_reference import tiny_config, tiny_hf_model
+
 from sp_jax.input_pipeline.positions import rope_index, token_types
 from sp_jax.models.text import KVCache, TextDecoder
 
@@ -99,13 +101,11 @@ def hf_hidden(hf, ids, mask, positions, deepstack=None):
     return _np(out.last_hidden_state)
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def run(params, config, ids, mask, positions, deepstack=None, cache=None):
-    def fwd(params, ids, mask, positions, deepstack, cache):
-        model = TextDecoder(config)
-        embeds = model.apply({"params": params}, ids, method=TextDecoder.embed)
-        return model.apply({"params": params}, embeds, positions, mask, deepstack, cache)
-
-    return jax.jit(fwd)(params, ids, mask, positions, deepstack, cache)
+    model = TextDecoder(config)
+    embeds = model.apply({"params": params}, ids, method=TextDecoder.embed)
+    return model.apply({"params": params}, embeds, positions, mask, deepstack, cache)
 
 
 def deepstack_inputs(ids, length=None, k=2, seed=0):
@@ -146,15 +146,45 @@ def test_deepstack_matches_hf(reference):
     assert diff < 1e-4, diff
 
 
-@pytest.mark.parametrize("remat_policy", ["none", "full"])
-def test_scan_off_and_remat_give_the_same_result(reference, remat_policy):
+def test_scan_off_gives_the_same_result(reference):
     _, params = reference
     ids, mask, positions = batch_with_padding()
     _, deepstack = deepstack_inputs(ids)
     scanned, _ = run(params, CONFIG, ids, mask, positions, deepstack)
-    config = CONFIG.replace(runtime={"scan_layers": False, "remat_policy": remat_policy})
-    unrolled, _ = run(params, config, ids, mask, positions, deepstack)
+    unrolled, _ = run(params, CONFIG.replace(runtime={"scan_layers": False}), ids, mask, positions, deepstack)
     np.testing.assert_allclose(np.asarray(unrolled), np.asarray(scanned), atol=1e-5, rtol=0)
+
+
+@pytest.mark.slow
+def test_scan_off_and_remat_give_the_same_values_and_gradients(reference):
+    _, params = reference
+    ids, mask, positions = batch_with_padding()
+    _, deepstack = deepstack_inputs(ids)
+
+    def value_and_grad(config):
+        def loss(params):
+            model = TextDecoder(config)
+            embeds = model.apply({"params": params}, ids, method=TextDecoder.embed)
+            hidden, _ = model.apply({"params": params}, embeds, positions, mask, deepstack)
+            return jnp.sum(jnp.sin(hidden) * mask[..., None])
+
+        return jax.jit(jax.value_and_grad(loss))(params)
+
+    want = value_and_grad(CONFIG)
+    for scan, policy in [(True, "dots_with_no_batch_dims"), (False, "full")]:
+        got = value_and_grad(CONFIG.replace(runtime={"scan_layers": scan, "remat_policy": policy}))
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-4, rtol=1e-4, err_msg=f"{scan} {policy}")
+
+
+def test_bfloat16_compute_stays_close_to_float32(reference):
+    _, params = reference
+    ids, mask, positions = batch_with_padding()
+    ref, _ = run(params, CONFIG, ids, mask, positions)
+    got, _ = run(params, CONFIG.replace(runtime={"dtype": "bfloat16"}), ids, mask, positions)
+    assert got.dtype == jnp.bfloat16
+    err = np.abs(real(got.astype(jnp.float32), mask) - real(ref, mask)).max() / np.abs(real(ref, mask)).max()
+    assert err < 0.05, err
 
 
 def test_kv_cache_prefill_then_decode_equals_full_forward(reference):
