@@ -25,6 +25,7 @@ import itertools
 from typing import Literal
 
 import numpy as np
+
 from sp_jax.models.config import ModelConfig
 
 TEXT, IMAGE, VIDEO, DEPTH = 0, 1, 2, 3

@@ -33,6 +33,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.text import KVCache, TextDecoder
 from sp_jax.models.vision import VisionTower

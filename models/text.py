@@ -24,6 +24,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+
 from sp_jax.models.config import ModelConfig, TextConfig
 from sp_jax.models.layers import RMSNorm, apply_rope, attention, causal_mask, remat, segment_mask
 

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 from hf_reference import hf_vision_to_params, tiny_config, tiny_hf_model
+from test_text import hf_language_model_to_params
+
 from sp_jax.input_pipeline.positions import rope_index, token_types
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, check_batch, init_params
 from sp_jax.models.text import KVCache
 from sp_jax.models.vision_layout import vision_inputs
-from test_text import hf_language_model_to_params
 
 CONFIG = tiny_config()
 IMG, VS, VE = CONFIG.image_token_id, CONFIG.vision_start_token_id, CONFIG.vision_end_token_id

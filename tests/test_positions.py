@@ -8,9 +8,10 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel
+
 from sp_jax.input_pipeline.positions import rope_index, token_types
 from sp_jax.models.config import DepthConfig, ModelConfig
-from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel
 
 IMG, VID, VS, VE, DPT = 151655, 151656, 151652, 151653, 151671
 
