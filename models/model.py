@@ -147,7 +147,10 @@ class SpatialPointModel(nn.Module):
         return self.logits(hidden[:, -1]), cache
 
     def decode_step(self, tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
-        """One token per row: tokens [B], positions [3, B] → (logits [B, V], cache advanced by one slot)."""
+        """One token per row: tokens [B], positions [3, B] → (logits [B, V], cache advanced by one slot).
+
+        The new token joins segment 1, so the prompt's real tokens must carry attention_mask 1 (no packing).
+        """
         ids = tokens[:, None]
         embeds = self.language_model.embed(ids)
         hidden, cache = self.language_model(embeds, positions[:, :, None], jnp.ones_like(ids, jnp.int32), None, cache)
