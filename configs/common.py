@@ -19,6 +19,7 @@ import dataclasses
 from typing import Any
 
 import ml_collections
+
 from sp_jax.models.config import DepthConfig, ModelConfig, RuntimeConfig, TextConfig, VisionConfig
 
 # The paper's ablations (Tables 3-4) plus the two remaining depth switches, each as a ModelConfig.depth change.

@@ -5,6 +5,7 @@ computed only at answer positions, so the wide vocabulary costs little beyond th
 from __future__ import annotations
 
 import ml_collections
+
 from sp_jax.configs import common
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ml_collections
+
 from sp_jax.configs import common
 
 
@@ -27,7 +28,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         "mrope_section": (4, 2, 2),
     }
     c.model.tie_word_embeddings = True
-    c.data.update(seq_len=96, max_answer_tokens=24, image_size=64)
+    c.data.update(seq_len=64, max_answer_tokens=24, image_size=32)
     c.mesh.update(data=-1, fsdp=1, tensor=1)
     c.optim.update(lr=3e-3, warmup_frac=0.05, clip_norm=1.0)
     c.stage1.update(num_steps=20)

@@ -13,6 +13,7 @@ Ablations: `--config configs/spatialpoint_4b.py:rgb_only` (or shared, no_special
 from __future__ import annotations
 
 import ml_collections
+
 from sp_jax.configs import common
 
 

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from sp_jax.configs import common
 
+from sp_jax.configs import common
 from sp_jax.train import optim
 
 OPTIM = dict(lr=1e-2, warmup_frac=0.1, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.1, clip_norm=1.0)

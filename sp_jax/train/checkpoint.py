@@ -44,7 +44,12 @@ class Checkpointer:
     def __init__(self, directory: str | Path, *, keep: int = 3, async_save: bool = True):
         self.directory = Path(directory).absolute()
         options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=async_save, create=True)
-        self._manager = ocp.CheckpointManager(self.directory, options=options)
+        handlers = {
+            "state": ocp.StandardCheckpointHandler(),
+            "data": grain.checkpoint.CheckpointHandler(),
+            "config": ocp.JsonCheckpointHandler(),
+        }
+        self._manager = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
@@ -89,7 +94,8 @@ def restore_params(directory: str | Path, abstract_params: Any, step: int | None
     Stage 2 starts here from stage 1: its optimiser state (of another group structure) is not read at all.
     """
     directory = Path(directory).absolute()
-    manager = ocp.CheckpointManager(directory, options=ocp.CheckpointManagerOptions(create=False))
+    options = ocp.CheckpointManagerOptions(create=False, read_only=True)
+    manager = ocp.CheckpointManager(directory, options=options, item_handlers={"state": ocp.PyTreeCheckpointHandler()})
     step = manager.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{directory}: no checkpoint to take parameters from")
@@ -99,6 +105,6 @@ def restore_params(directory: str | Path, abstract_params: Any, step: int | None
     restore = ocp.args.PyTreeRestore(
         item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True
     )
-    params = manager.restore(step, args=ocp.args.Composite(state=restore)).state["params"]
+    params = manager.restore(step, args=ocp.args.Composite(state=restore))["state"]["params"]
     manager.close()
     return params

@@ -39,8 +39,9 @@ Hook = Callable[[int, TrainState], dict[str, float] | None]
 class Model:
     """What the trainer needs from a model: a boxed init (logical axis names on every parameter) and the step fns."""
 
-    init: Callable[[jax.Array, Batch], Any]  # (rng, micro-batch) -> {"params": boxed tree}
+    init: Callable[[jax.Array], Any]  # rng -> boxed parameter tree (flax `Partitioned` leaves)
     fns: ModelFns
+    check_batch: Callable[[Batch], None] = lambda batch: None  # host-side consistency check of one micro-batch
 
 
 @dataclasses.dataclass
@@ -73,20 +74,24 @@ def maybe_initialize_distributed() -> None:
 
 
 def build_model(model_cfg: Any) -> Model:
-    from sp_jax.models.model import SpatialPoint  # noqa: PLC0415  (models import is heavy; only when training)
+    from sp_jax.models import model as model_lib  # noqa: PLC0415  (heavy; only when training)
 
-    module = SpatialPoint(model_cfg)
+    module = model_lib.SpatialPointModel(model_cfg)
     fns = ModelFns(
         hidden=lambda p, b: module.apply({"params": p}, b),
-        logits=lambda p, h: module.apply({"params": p}, h, method=SpatialPoint.lm_head),
+        logits=lambda p, h: module.apply({"params": p}, h, method="logits"),
     )
-    return Model(init=lambda rng, b: module.init(rng, b), fns=fns)
+    return Model(
+        init=lambda rng: model_lib.init_params(model_cfg, rng),
+        fns=fns,
+        check_batch=lambda b: model_lib.check_batch(b, model_cfg),
+    )
 
 
 def build_data(config: ml_collections.ConfigDict, model_cfg: Any, micro_batch: int) -> Data:
     from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
 
-    it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch, seed=config.train.seed)
+    it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch)
     return Data(iterator=it, num_records=n)
 
 
@@ -166,8 +171,7 @@ def train(
     lead = jax.process_index() == 0
 
     # Abstract init → shardings; nothing is materialised unsharded.
-    first = next(data.iterator)
-    boxed = jax.eval_shape(model.init, jax.random.key(tc.seed), first)["params"]
+    boxed = jax.eval_shape(model.init, jax.random.key(tc.seed))
     param_sh = sharding.param_shardings(boxed, mesh)
     abstract_params = sharding.unbox(boxed)
     opt = optim.make_optimizer(abstract_params, config.optim, config[f"stage{stage}"].groups, total)
@@ -187,10 +191,9 @@ def train(
                 f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
                 f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
             )
-        state = ckpt.restore(target, data_source_iter, saved_step)  # also rewinds the iterator past `first`
-        first = None
+        state = ckpt.restore(target, data_source_iter, saved_step)
     else:
-        params = _initial_params(config, model, first, param_sh, target.params)
+        params = _initial_params(config, model, param_sh, target.params)
         state = jax.jit(lambda p: init_state(p, opt), out_shardings=state_sh, donate_argnums=0)(params)
 
     stacked_sh = None
@@ -230,11 +233,13 @@ def train(
     try:
         with _Preemption() as preemption:
             for step in range(start + 1, total + 1):
-                micros = [first] if first is not None else []
-                first = None
-                micros += [next(data_source_iter) for _ in range(tc.grad_accum - len(micros))]
+                micros = [next(data_source_iter) for _ in range(tc.grad_accum)]
                 for mb in micros:
                     check_batch(mb, config, step)
+                    try:
+                        model.check_batch(mb)
+                    except ValueError as e:
+                        raise ValueError(f"step {step}: {e}") from e
                 batch = jax.tree.map(lambda *xs: np.stack(xs), *micros)
                 if step_fn is None:
                     stacked_sh = _stacked_shardings(micros[0], mesh)
@@ -283,20 +288,19 @@ def train(
     return TrainResult(state=state, history=history, preempted=preempted)
 
 
-def _initial_params(
-    config: ml_collections.ConfigDict, model: Model, first: Batch, param_sh: Any, target_params: Any
-) -> Any:
+def _initial_params(config: ml_collections.ConfigDict, model: Model, param_sh: Any, target_params: Any) -> Any:
     """Fresh parameters, placed straight into their shardings: stage-1 weights for stage 2, else random init."""
     tc = config.train
-    if tc.stage == 2:
-        if not tc.init_from:
-            raise ValueError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
+    if tc.stage == 2 and tc.init_from:
         return checkpoint.restore_params(Path(tc.init_from) / "checkpoints", target_params)
+    if tc.stage == 2 and model_config_from(config).depth.enabled:
+        # An RGB-only model has no stage 1; a SpatialPoint model's stage 2 must not silently start untrained.
+        raise ValueError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
     if config.model.init:
         from sp_jax.hf.checkpoint import load_hf_folder  # noqa: PLC0415
 
         _, params = load_hf_folder(config.model.init, shardings=param_sh)
         checkpoint.check_param_shapes(params, target_params, config.model.init)
         return params
-    init = jax.jit(lambda rng, b: sharding.unbox(model.init(rng, b))["params"], out_shardings=param_sh)
-    return init(jax.random.key(tc.seed), first)
+    init = jax.jit(lambda rng: sharding.unbox(model.init(rng)), out_shardings=param_sh)
+    return init(jax.random.key(tc.seed))
