@@ -106,6 +106,15 @@ def _depth_sample(seed=0, hw=(60, 80)):
     return rgb, d
 
 
+def decode_depth_patches(pixel_values, grid, vision):
+    """Undo patchify + normalisation of a spatialbot depth image and decode it to uint16 mm [H', W']."""
+    _, gh, gw = (int(x) for x in grid[0])
+    m, p = vision.spatial_merge_size, vision.patch_size
+    x = pixel_values.reshape(gh // m, gw // m, m, m, 3, vision.temporal_patch_size, p, p)[:, :, :, :, :, 0]
+    image = x.transpose(0, 2, 5, 1, 3, 6, 4).reshape(gh * p, gw * p, 3)  # (bh, m, p, bw, m, p, C)
+    return depth_lib.decode_spatialbot(np.rint((image * 0.5 + 0.5) * 255).astype(np.uint8))
+
+
 def test_depth_segment_layout_and_pixels(tok):
     p = proc.Processor(WITH_DEPTH, proc.ProcessorConfig(image_size=(64, 64)), tok)
     rgb, d = _depth_sample()
@@ -116,12 +125,25 @@ def test_depth_segment_layout_and_pixels(tok):
     assert ids[at : at + 2 * n + 4] == [VS] + [IMG] * n + [VE, DPT_START] + [DPT] * n + [DPT_END]
     assert tok.decode(ids[at + 2 * n + 4 :]).startswith("Point at the cup.<|im_end|>\n<|im_start|>assistant\n")
     # Depth pixels are the spatialbot encoding of the nearest-resized map, normalised like RGB: undo and decode.
-    v = WITH_DEPTH.vision
-    rows = ex["depth"]["pixel_values"].reshape(2, 2, 2, 2, 3, 2, 16, 16)[:, :, :, :, :, 0]  # (bh, bw, m, m, C, p, p)
-    image = rows.transpose(0, 2, 5, 1, 3, 6, 4).reshape(64, 64, 3)
-    u8 = np.rint((image * 0.5 + 0.5) * 255).astype(np.uint8)
-    np.testing.assert_array_equal(depth_lib.decode_spatialbot(u8), depth_lib.resize_depth_nearest(d, (64, 64)))
-    assert ex["depth"]["pixel_values"].shape == (16, v.patch_dim)
+    np.testing.assert_array_equal(ex["depth"]["grid_thw"], ex["rgb"]["grid_thw"])
+    decoded = decode_depth_patches(ex["depth"]["pixel_values"], ex["depth"]["grid_thw"], WITH_DEPTH.vision)
+    np.testing.assert_array_equal(decoded, depth_lib.resize_depth_nearest(d, (64, 64)))
+
+
+def test_real_rgbd_frame_depth_is_lossless(tok):
+    color, depth = (
+        RGBD / "apc_shelf/color/frame-000000.color.png",
+        RGBD / "apc_shelf/depth_aligned_mm/frame-000000.depth.png",
+    )
+    if not (color.is_file() and depth.is_file()):
+        pytest.skip(f"{color.parent.parent} absent")
+    rgb, d = np.asarray(Image.open(color).convert("RGB")), np.asarray(Image.open(depth), dtype=np.uint16)
+    p = proc.Processor(WITH_DEPTH, proc.ProcessorConfig(max_pixels=320 * 256), tok)
+    ex = p(rgb, d, "Point at the tissue box.")
+    np.testing.assert_array_equal(ex["rgb"]["grid_thw"], [[1, 14, 20]])
+    decoded = decode_depth_patches(ex["depth"]["pixel_values"], ex["depth"]["grid_thw"], WITH_DEPTH.vision)
+    np.testing.assert_array_equal(decoded, depth_lib.resize_depth_nearest(d, (224, 320)))
+    assert decoded.max() > 0
 
 
 def test_depth_markers_vision_and_aligned_positions(tok):
