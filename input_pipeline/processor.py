@@ -19,17 +19,19 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from PIL import Image
-from transformers import PreTrainedTokenizerBase
 
 from sp_jax import depth as depth_lib
 from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.input_pipeline import positions as positions_lib
 from sp_jax.models import vision_layout
 from sp_jax.models.config import ModelConfig, VisionConfig
+
+if TYPE_CHECKING:
+    from transformers import PreTrainedTokenizerBase
 
 IM_END = "<|im_end|>"
 

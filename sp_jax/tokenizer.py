@@ -15,9 +15,10 @@ import json
 import shutil
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from transformers import AutoTokenizer, PreTrainedTokenizerBase
+if TYPE_CHECKING:
+    from transformers import PreTrainedTokenizerBase
 
 DEPTH_TOKENS: dict[str, int] = {"<dpt_start>": 151669, "<dpt_end>": 151670, "<dpt_pad>": 151671}
 # The Qwen3-VL-4B tokenizer_config's model_max_length (the text-only Qwen3 files say 131072).
@@ -58,6 +59,9 @@ def load_tokenizer(path: str | Path | None = None) -> PreTrainedTokenizerBase:
     path = Path(path) if path is not None else default_tokenizer_dir()
     if not path.is_dir():
         raise FileNotFoundError(f"tokenizer: {path} is not a folder")
+    # Imported here: `AutoTokenizer` pulls in torch, which grain workers (they unpickle a ready tokenizer) never need.
+    from transformers import AutoTokenizer  # noqa: PLC0415
+
     tok = AutoTokenizer.from_pretrained(str(path))
     missing = [t for t in DEPTH_TOKENS if t not in tok.get_vocab()]
     if missing:
