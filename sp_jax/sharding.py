@@ -8,8 +8,8 @@ shardings built here.
 Resolution follows flax (rules are tried in order; a mesh axis is used at most once per array) with one addition for
 parameters: a rule applies to a dimension only if the dimension's size is divisible by the mesh axes' total size. A
 dimension that no rule can take stays replicated, and later "fallback" rules give its mesh axis to another dimension
-(e.g. a `vocab` that does not divide `tensor` leaves `tensor` to `embed`). So any mesh works for any config, and
-`replicated_fraction` reports what that costs.
+(e.g. a vision width that does not divide `fsdp` leaves `fsdp` to the position-table rows). So any mesh works for any
+config, and `replicated_fraction` reports what that costs.
 """
 
 from __future__ import annotations
@@ -48,14 +48,10 @@ LOGICAL_RULES: tuple[tuple[str, MeshAxes], ...] = (
     ("embed", "fsdp"),
     ("vit_embed", "fsdp"),
     ("vit_merge", "fsdp"),
-    # fallbacks (non-divisible primaries)
+    # fallbacks, tried only when the primary dimension above did not divide its mesh axis
     ("vocab", "fsdp"),
     ("mlp", "fsdp"),
-    ("heads", "fsdp"),
     ("vit_mlp", "fsdp"),
-    ("vit_merge", "tensor"),
-    ("embed", "tensor"),
-    ("vit_embed", "tensor"),
     ("vit_pos", "fsdp"),
     ("vit_patch", "fsdp"),
     # never sharded
