@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -94,12 +95,12 @@ def smart_resize(height: int, width: int, factor: int, min_pixels: int, max_pixe
         raise ValueError(f"rgb: aspect ratio of {height}x{width} exceeds 200")
     h, w = round(height / factor) * factor, round(width / factor) * factor
     if h * w > max_pixels:
-        beta = np.sqrt(height * width / max_pixels)
-        h = max(factor, int(np.floor(height / beta / factor)) * factor)
-        w = max(factor, int(np.floor(width / beta / factor)) * factor)
+        beta = math.sqrt(height * width / max_pixels)
+        h = max(factor, math.floor(height / beta / factor) * factor)
+        w = max(factor, math.floor(width / beta / factor) * factor)
     elif h * w < min_pixels:
-        beta = np.sqrt(min_pixels / (height * width))
-        h, w = int(np.ceil(height * beta / factor)) * factor, int(np.ceil(width * beta / factor)) * factor
+        beta = math.sqrt(min_pixels / (height * width))
+        h, w = math.ceil(height * beta / factor) * factor, math.ceil(width * beta / factor) * factor
     return h, w
 
 

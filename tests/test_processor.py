@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil, smart_resize
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel
 
 from sp_jax import depth as depth_lib
@@ -85,6 +85,13 @@ def test_hf_parity_real_frame(tok):
 )
 def test_smart_resize_spec_examples(hw, want):
     assert proc.smart_resize(*hw, 32, 65536, 16777216) == want
+
+
+def test_smart_resize_matches_hf_on_random_sizes():
+    rng = np.random.default_rng(0)
+    for h, w in rng.integers(1, 5000, (300, 2)).tolist():
+        if max(h, w) / min(h, w) <= 200:
+            assert proc.smart_resize(h, w, 32, 65536, 1280 * 32 * 32) == smart_resize(h, w, 32, 65536, 1280 * 32 * 32)
 
 
 def test_fixed_size_and_hf_config_round_trip(tok):
