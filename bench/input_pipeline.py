@@ -12,9 +12,11 @@ the step fed (> 1) or the step waits for data (< 1).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -67,7 +69,13 @@ def main() -> None:
     parser.add_argument("--workers", default="0,1,2")
     parser.add_argument("--train-steps", type=int, default=6, help="timed train steps per stage (0: skip the peer)")
     args = parser.parse_args()
+    # TFDS and the trainer print progress to stdout; keep stdout for the one JSON object.
+    with contextlib.redirect_stdout(sys.stderr):
+        out = run(args)
+    print(json.dumps(out))
 
+
+def run(args: argparse.Namespace) -> dict:
     import importlib  # noqa: PLC0415
 
     from sp_jax.configs.common import model_config_from  # noqa: PLC0415
@@ -111,7 +119,7 @@ def main() -> None:
                 out[f"train_step_stage{stage}_samples_per_s"] = round(rate, 2)
                 out[f"ratio_best_pipeline_to_stage{stage}"] = round(best / rate, 2)
         out["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
-    print(json.dumps(out))
+    return out
 
 
 if __name__ == "__main__":
