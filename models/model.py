@@ -1,4 +1,4 @@
-"""The full model: Qwen3-VL (vision tower + Qwen3 decoder), growing into SpatialPoint (+ a depth tower).
+"""The full model: SpatialPoint = Qwen3-VL (vision tower + Qwen3 decoder) + a depth tower (DESIGN §2).
 
 Functional API, every method a pure function of `(params, inputs)`:
 
@@ -18,11 +18,15 @@ which are dropped. DeepStack features are added to the outputs of the first K de
 prefill only (`decode_step` never sees images). Prefill expects left padding (the last column is a real token of
 every row); the decode position of the n-th real token (0-based) is `n + rope_delta` on all three axes.
 
-Call `check_batch(batch, config)` on the host before jitting: it verifies that the number of `<|image_pad|>` tokens
-equals the number of merged tokens of the real images (under jit a mismatch would silently drop or keep rows).
+SpatialPoint (`depth.input != "none"`): `batch["depth"]` is the same kind of dict for the encoded depth images (the
+encoding, the segment markers and the depth M-RoPE positions are all host side). The depth tower's merged tokens
+replace the `<dpt_pad>` rows the same way, and with `depth.deepstack` its DeepStack features are added at those rows
+alongside the RGB ones. `depth.tower = "dual"` runs a separate tower, `depth_visual/` (same tree as `visual/`,
+initialised as a copy of it: `init_params`, `depth_tower_from_rgb`); `"shared"` runs `visual/` on depth too.
 
-`depth.input != "none"` (SpatialPoint's `depth_visual/` tower, whose merged tokens replace the `<dpt_pad>` rows the
-same way) is not implemented yet and is refused with an error.
+Call `check_batch(batch, config)` on the host before jitting: it verifies that the number of `<|image_pad|>` (and
+`<dpt_pad>`) tokens equals the number of merged tokens of the real images (under jit a mismatch would silently drop
+or keep rows).
 """
 
 from __future__ import annotations
@@ -48,61 +52,85 @@ def placeholder_rows(input_ids: Array, token_id: int, count: int) -> Array:
     return jnp.nonzero(flat, size=count, fill_value=flat.shape[0])[0].astype(jnp.int32)
 
 
+def _merged_tokens(images: dict[str, Any] | None, config: ModelConfig) -> int:
+    if images is None:
+        return 0
+    return int((np.asarray(images["segment_ids"]) != 0).sum()) // config.vision.merge_unit
+
+
 def check_batch(batch: dict[str, Any], config: ModelConfig) -> None:
-    """Host-side (numpy) check that `<|image_pad|>` tokens and the real merged image tokens pair up one to one."""
+    """Host-side (numpy) check that the image / depth pad tokens and the real merged tokens pair up one to one."""
     ids = np.asarray(batch["input_ids"])
     if ids.ndim != 2:
         raise ValueError(f"batch['input_ids']: expected [B, T], got shape {ids.shape}")
     for key, shape in (("attention_mask", ids.shape), ("positions", (3, *ids.shape))):
         if key in batch and np.shape(batch[key]) != shape:
             raise ValueError(f"batch[{key!r}]: shape {np.shape(batch[key])}, expected {shape}")
-    n_pads = int((ids == config.image_token_id).sum())
-    n_merged = 0
-    if "rgb" in batch:
-        real_patches = int((np.asarray(batch["rgb"]["segment_ids"]) != 0).sum())
-        n_merged = real_patches // config.vision.merge_unit
-    if n_pads != n_merged:
-        raise ValueError(
-            f"batch: {n_pads} <|image_pad|> tokens (id {config.image_token_id}) in input_ids but the images of "
-            f"batch['rgb'] give {n_merged} merged tokens"
-        )
+    if "depth" in batch and not config.depth.enabled:
+        raise ValueError("batch['depth'] given, but the model config has depth.input = 'none' (RGB only)")
+    segments = [("<|image_pad|>", config.image_token_id, "rgb")]
+    if config.depth.enabled:
+        segments.append(("<dpt_pad>", config.depth.pad_token_id, "depth"))
+    for token, token_id, key in segments:
+        n_pads = int((ids == token_id).sum())
+        n_merged = _merged_tokens(batch.get(key), config)
+        if n_pads != n_merged:
+            raise ValueError(
+                f"batch: {n_pads} {token} tokens (id {token_id}) in input_ids but the images of "
+                f"batch[{key!r}] give {n_merged} merged tokens"
+            )
 
 
 def example_batch(config: ModelConfig) -> dict[str, Any]:
-    """The smallest batch that touches every parameter (one merge-block image + one text token), for `init`."""
+    """The smallest batch that touches every parameter (one merge-block image, its depth image when depth is on,
+    one text token), for `init`."""
     m = config.vision.spatial_merge_size
     grid = np.array([[1, m, m]])
-    ids = np.array([[config.vision_start_token_id, config.image_token_id, config.vision_end_token_id, 0]], np.int32)
     pixels = np.zeros((m * m, config.vision.patch_dim), np.float32)
-    return {
+    ids = [config.vision_start_token_id, config.image_token_id, config.vision_end_token_id]
+    batch: dict[str, Any] = {"rgb": vision_inputs(grid, config.vision, pixel_values=pixels)}
+    d = config.depth
+    if d.enabled:
+        ids += [d.start_token_id, d.pad_token_id, d.end_token_id]
+        batch["depth"] = vision_inputs(grid, config.vision, pixel_values=pixels)
+    ids = np.array([ids + [0]], np.int32)
+    t = ids.shape[1]
+    return batch | {
         "input_ids": ids,
         "attention_mask": np.ones_like(ids),
-        "positions": np.broadcast_to(np.arange(4, dtype=np.int32), (3, 1, 4)).copy(),
-        "rgb": vision_inputs(grid, config.vision, pixel_values=pixels),
+        "positions": np.broadcast_to(np.arange(t, dtype=np.int32), (3, 1, t)).copy(),
     }
 
 
+def depth_tower_from_rgb(params: dict[str, Any], config: ModelConfig) -> dict[str, Any]:
+    """`params` with `depth_visual/` set to a copy of `visual/` (the paper's initialisation of the depth backbone)
+    when `config` has a dual depth tower; unchanged otherwise. Works on boxed (logically partitioned) trees too."""
+    if not (config.depth.enabled and config.depth.tower == "dual"):
+        return params
+    # A copy, not the same arrays: a donated train state may not hold one buffer twice.
+    return {**params, "depth_visual": jax.tree.map(jnp.copy, params["visual"])}
+
+
 def init_params(config: ModelConfig, rng: Array) -> dict[str, Any]:
-    """Randomly initialised parameters (boxed with their logical axis names; `nn.unbox` for plain arrays).
+    """Randomly initialised parameters (boxed with their logical axis names; `nn.unbox` for plain arrays), the depth
+    tower (if dual) a copy of the RGB tower.
 
     `jax.eval_shape(lambda: init_params(config, jax.random.key(0)))` gives the abstract tree without allocating.
     """
-    return SpatialPointModel(config).init(rng, example_batch(config))["params"]
+    params = SpatialPointModel(config).init(rng, example_batch(config))["params"]
+    return depth_tower_from_rgb(dict(params), config)
 
 
 class SpatialPointModel(nn.Module):
-    """Qwen3-VL (`depth.input == "none"`); parameters `visual/`, `language_model/` and, untied, `lm_head/`."""
+    """Parameters `visual/`, `language_model/`, untied `lm_head/` and, with a dual depth tower, `depth_visual/`."""
 
     config: ModelConfig
 
     def setup(self) -> None:
         cfg = self.config
-        if cfg.depth.enabled:
-            raise NotImplementedError(
-                f"depth.input = {cfg.depth.input!r}: the SpatialPoint depth tower is not implemented yet; "
-                "use depth.input='none' (plain Qwen3-VL)"
-            )
         self.visual = VisionTower(cfg)
+        if cfg.depth.enabled and cfg.depth.tower == "dual":
+            self.depth_visual = VisionTower(cfg)
         self.language_model = TextDecoder(cfg)
         if not cfg.tie_word_embeddings:
             t = cfg.text
@@ -115,16 +143,33 @@ class SpatialPointModel(nn.Module):
             )
 
     def embed(self, batch: dict[str, Any]) -> tuple[Array, tuple[Array, Array] | None]:
-        """Token embeddings with the image features in place: ([B, T, D], DeepStack (rows [M], features [K, M, D]))."""
+        """Token embeddings with the image (and depth) features in place:
+        ([B, T, D], DeepStack (rows [M], features [K, M, D]) of every segment that adds DeepStack features)."""
+        cfg = self.config
         ids = batch["input_ids"]
         embeds = self.language_model.embed(ids)
-        if "rgb" not in batch:
-            return embeds, None
-        merged, deepstack = self.visual(batch["rgb"])  # [M, D], [K, M, D]
-        rows = placeholder_rows(ids, self.config.image_token_id, merged.shape[0])
         b, t, d = embeds.shape
-        embeds = embeds.reshape(b * t, d).at[rows].set(merged.astype(embeds.dtype), mode="drop").reshape(b, t, d)
-        return embeds, (rows, deepstack)
+        # (batch key, tower, placeholder id, whether its DeepStack features are added)
+        segments = [("rgb", self.visual, cfg.image_token_id, True)]
+        if cfg.depth.enabled:
+            tower = self.depth_visual if cfg.depth.tower == "dual" else self.visual
+            segments.append(("depth", tower, cfg.depth.pad_token_id, cfg.depth.deepstack))
+        flat = embeds.reshape(b * t, d)
+        stack_rows, stack_feats = [], []
+        for key, tower, token_id, adds_deepstack in segments:
+            if key not in batch:
+                continue
+            merged, deepstack = tower(batch[key])  # [M, D], [K, M, D]
+            rows = placeholder_rows(ids, token_id, merged.shape[0])
+            flat = flat.at[rows].set(merged.astype(flat.dtype), mode="drop")
+            if adds_deepstack:
+                stack_rows.append(rows)
+                stack_feats.append(deepstack)
+        embeds = flat.reshape(b, t, d)
+        if not stack_rows:
+            return embeds, None
+        # Segments occupy disjoint rows, so one concatenated scatter-add equals one per segment.
+        return embeds, (jnp.concatenate(stack_rows), jnp.concatenate(stack_feats, axis=1))
 
     def __call__(self, batch: dict[str, Any]) -> Array:
         """Hidden states [B, T, D] after the final norm (no LM head: training takes logits where it needs them)."""
