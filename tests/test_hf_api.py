@@ -8,9 +8,9 @@ import torch
 import transformers
 from hf_reference import tiny_config, tiny_hf_model
 from jax.sharding import PartitionSpec
-from sp_jax.input_pipeline.positions import token_types
 
 from sp_jax import hf, sharding
+from sp_jax.input_pipeline.positions import token_types
 
 GRIDS = np.array([[1, 4, 4], [1, 4, 6]])  # 16 + 24 patches → 4 + 6 merged tokens
 
@@ -125,3 +125,19 @@ def test_save_pretrained_loads_in_transformers(setup, tmp_path):
     for name, tensor in reloaded.state_dict().items():
         torch.testing.assert_close(tensor, want[name], rtol=0, atol=0, msg=name)
     assert hf.from_pretrained(out).generation_config == ours.generation_config
+
+
+def test_shapes_are_bucketed_and_sampling_is_seeded(setup, batch2):
+    config, _, _, ours = setup
+    ours.logits(**batch2)
+    compiled = ours._logits_fn._cache_size()
+    shorter = {
+        k: v[:, 1:] if k in ("input_ids", "attention_mask", "mm_token_type_ids") else v for k, v in batch2.items()
+    }
+    ours.logits(**shorter)  # T 19 -> 18: same bucket, no new program
+    assert ours._logits_fn._cache_size() == compiled
+    prompt = {k: v[1:] for k, v in batch2.items() if k in ("input_ids", "attention_mask")}  # the text-only row
+    kw = dict(max_new_tokens=4, do_sample=True, temperature=1.5, top_k=50, top_p=0.9)
+    a, b = ours.generate(**prompt, seed=7, **kw), ours.generate(**prompt, seed=7, **kw)
+    np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(ours.generate(**prompt, seed=s, **kw), a) for s in (8, 9, 10))

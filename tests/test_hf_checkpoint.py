@@ -15,7 +15,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 
-from sp_jax import sharding
+from sp_jax import cli, sharding
 from sp_jax.hf import checkpoint
 
 
@@ -249,3 +249,30 @@ def test_sp_jax_folder_round_trip(tied, tmp_path):
     assert config2.replace(depth=config.depth) == config
     for a, b in zip(jax.tree.leaves(params2), jax.tree.leaves(params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_convert_cli_round_trip(untied, tmp_path, capsys):
+    config, model, folder = untied
+    src = _copy_folder(folder, tmp_path / "src")
+    (src / "tokenizer_config.json").write_text('{"marker": 1}')
+    assert cli.main(["convert", str(src), str(tmp_path / "spjax"), "--to", "sp-jax"]) == 0
+    assert checkpoint.is_sp_jax_folder(tmp_path / "spjax")
+    assert (tmp_path / "spjax" / "tokenizer_config.json").read_text() == '{"marker": 1}'
+    rc = cli.main(["convert", str(tmp_path / "spjax"), str(tmp_path / "hf"), "--to", "hf", "--max-shard-size", "200KB"])
+    assert rc == 0 and "wrote hf folder" in capsys.readouterr().out
+    out = tmp_path / "hf"
+    written = {}
+    for f in out.glob("*.safetensors"):
+        written.update(load_file(f))
+    sd = _state_dict(model)
+    assert written.keys() == sd.keys() and len(list(out.glob("*.safetensors"))) > 1
+    for k in sd:
+        np.testing.assert_array_equal(written[k], sd[k], err_msg=k)
+    assert (out / "tokenizer_config.json").read_text() == '{"marker": 1}'
+    assert json.loads((out / "generation_config.json").read_text()) == json.loads(
+        (src / "generation_config.json").read_text()
+    )
+    assert cli.main(["convert", str(src), str(tmp_path / "bf16"), "--to", "hf", "--dtype", "bfloat16"]) == 0
+    assert load_file(tmp_path / "bf16" / "model.safetensors")["lm_head.weight"].dtype == np.dtype("bfloat16")
+    assert cli.main(["convert", str(tmp_path / "nowhere"), str(tmp_path / "x"), "--to", "hf"]) == 1
+    assert "nowhere: not a folder" in capsys.readouterr().err
