@@ -163,6 +163,15 @@ def train(
     micro = tc.batch_size // tc.grad_accum
     if micro % jax.process_count():
         raise ValueError(f"micro-batch {micro} not divisible by {jax.process_count()} processes")
+    ckpt = checkpoint.Checkpointer(workdir / "checkpoints", keep=tc.keep, async_save=tc.async_checkpoint)
+    saved_step = ckpt.latest_step()
+    if saved_step is not None:
+        saved_stage = ckpt.saved_config(saved_step)["train"]["stage"]
+        if saved_stage != stage:
+            raise ValueError(
+                f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
+                f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
+            )
     model_cfg = model_config_from(config)
     model = model or build_model(model_cfg)
     data = data or build_data(config, model_cfg, micro // jax.process_count())
@@ -181,16 +190,8 @@ def train(
     state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
     target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, state_sh)
 
-    ckpt = checkpoint.Checkpointer(workdir / "checkpoints", keep=tc.keep, async_save=tc.async_checkpoint)
     data_source_iter = data.iterator
-    saved_step = ckpt.latest_step()
     if saved_step is not None:
-        saved_stage = ckpt.saved_config(saved_step)["train"]["stage"]
-        if saved_stage != stage:
-            raise ValueError(
-                f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
-                f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
-            )
         state = ckpt.restore(target, data_source_iter, saved_step)
     else:
         params = _initial_params(config, model, param_sh, target.params)

@@ -1,0 +1,200 @@
+"""The trainer end to end on the grain pipeline: metrics files, resume, NaN and cross-stage errors, SIGKILL resume,
+and the mini config overfitting (the real model; RGB-only until the depth tower lands in models/model.py)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sp_jax.configs import common, mini
+from sp_jax.input_pipeline import tfds_builder
+from sp_jax.train import checkpoint, trainer
+from sp_jax.train import step as st
+
+N_RECORDS = 8
+
+
+def sample(i: int) -> dict:
+    rng = np.random.default_rng(i)
+    return {
+        "id": f"s{i}",
+        "rgb": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+        "depth_mm": rng.integers(300, 5000, (32, 32), dtype=np.uint16),
+        "intrinsics": [30.0, 30.0, 16.0, 16.0],
+        "kind": "touchable",
+        "subtype": "object pointing",
+        "question": f"Point at object {i}.",
+        "answer": f"[({100 * i + 7}, {50 * i + 3}, {1000 + i})]",
+        "points": [[100 * i + 7, 50 * i + 3, 1000 + i]],
+        "meta": {},
+    }
+
+
+@pytest.fixture(scope="module")
+def data_path(tmp_path_factory):
+    samples = tfds_builder.samples_source([sample(i) for i in range(N_RECORDS)])
+    return str(tfds_builder.write_dataset(tmp_path_factory.mktemp("data"), {"train": samples}))
+
+
+def config(data_path, **train):
+    c = mini.get_config("rgb_only")
+    c.data.path = data_path
+    c.train.update({"stage": 2, **train})
+    return c
+
+
+class TinyLM(nn.Module):
+    """Embedding + RGB patch features: compiles in about a second, exercises the trainer on real batches."""
+
+    poison: bool = False
+
+    @nn.compact
+    def __call__(self, batch):
+        emb = self.param(
+            "embedding", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vocab", "embed")), (151936, 8)
+        )
+        w = self.param(
+            "kernel", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vit_patch", "vit_embed")), (1536, 8)
+        )
+        h = emb[batch["input_ids"]] + jnp.tanh(batch["rgb"]["pixel_values"] @ w).mean(0)
+        return h * jnp.nan if self.poison else h
+
+    def logits(self, h):
+        return h @ self.variables["params"]["embedding"].T
+
+
+def tiny(poison=False) -> trainer.Model:
+    m = TinyLM(poison)
+    return trainer.Model(
+        init=lambda rng: {"language_model": m.init(rng, _example())["params"]},
+        fns=st.ModelFns(
+            hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
+            logits=lambda p, h: m.apply({"params": p["language_model"]}, h, method="logits"),
+        ),
+    )
+
+
+def _example():
+    return {"input_ids": np.zeros((1, 4), np.int32), "rgb": {"pixel_values": np.zeros((4, 1536), np.float32)}}
+
+
+def read_jsonl(path):
+    last = {}
+    for line in path.read_text().splitlines():
+        row = json.loads(line)
+        last[row["step"]] = row  # a resumed run rewrites the steps after its checkpoint: keep the latest
+    return last
+
+
+def test_metrics_files_and_resume_from_workdir(data_path, tmp_path):
+    c = config(data_path, ckpt_every=2, log_every=1)
+    c.stage2.num_steps = 3
+    result = trainer.train(c, tmp_path, model=tiny())
+    rows = read_jsonl(tmp_path / "metrics.jsonl")
+    assert sorted(rows) == [1, 2, 3]
+    for key in ("loss", "token_accuracy", "grad_norm", "lr", "step_time", "tokens_per_s", "mfu", "batch_crc32"):
+        assert key in rows[3], key
+    assert [rows[s]["loss"] for s in (1, 2, 3)] == [h["loss"] for h in result.history]  # full float precision
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 3
+
+    c.stage2.num_steps = 5  # a longer run in the same workdir continues at step 4
+    result = trainer.train(c, tmp_path, model=tiny())
+    assert [h["step"] for h in result.history] == [4, 5] and int(result.state.step) == 5
+
+
+def test_nan_loss_names_the_step_and_saves_nothing(data_path, tmp_path):
+    c = config(data_path, ckpt_every=1)
+    c.stage2.num_steps = 3
+    with pytest.raises(FloatingPointError, match="step 1: non-finite loss"):
+        trainer.train(c, tmp_path, model=tiny(poison=True))
+    assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() is None
+
+
+def test_resume_refuses_to_cross_stages_and_stage_errors(data_path, tmp_path):
+    c = config(data_path)
+    c.stage2.num_steps = 1
+    trainer.train(c, tmp_path, model=tiny())
+    spatial = mini.get_config()  # a SpatialPoint stage 1 on top of that stage-2 workdir
+    spatial.data.path = data_path
+    with pytest.raises(ValueError, match="holds a stage-2 checkpoint .* cannot cross stages"):
+        trainer.train(spatial, tmp_path, model=tiny())
+    with pytest.raises(ValueError, match="RGB-only"):
+        trainer.train(config(data_path, stage=1), tmp_path / "s1", model=tiny())
+    spatial.train.stage = 2
+    with pytest.raises(ValueError, match="stage 2 needs config.train.init_from"):
+        trainer.train(spatial, tmp_path / "s2", model=tiny())
+    too_long = config(data_path)
+    too_long.data.max_answer_tokens = 4
+    with pytest.raises(ValueError, match="step 1: row 0 has .* supervised tokens > config.data.max_answer_tokens 4"):
+        trainer.train(too_long, tmp_path / "long", model=tiny())
+
+
+def _cli(workdir, data_path, steps):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu")
+    args = [
+        sys.executable,
+        "-m",
+        "sp_jax.cli",
+        "train",
+        "--config",
+        "configs/mini.py:rgb_only",
+        "--workdir",
+        str(workdir),
+    ]
+    args += [f"--config.data.path={data_path}", "--config.train.stage=2", f"--config.stage2.num_steps={steps}"]
+    args += ["--config.train.ckpt_every=3", "--config.train.log_every=1"]
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.mark.slow
+def test_sigkill_resume_is_bitwise_exact(data_path, tmp_path):
+    steps = 7
+    full = _cli(tmp_path / "full", data_path, steps)
+    out, _ = full.communicate(timeout=900)
+    assert full.returncode == 0, out
+
+    killed = _cli(tmp_path / "killed", data_path, steps)
+    log = tmp_path / "killed" / "metrics.jsonl"
+    while not (log.exists() and any(json.loads(x)["step"] >= 4 for x in log.read_text().splitlines())):
+        assert killed.poll() is None, killed.stdout.read()
+        time.sleep(0.05)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    assert steps not in read_jsonl(log)
+    resumed = _cli(tmp_path / "killed", data_path, steps)
+    out, _ = resumed.communicate(timeout=900)
+    assert resumed.returncode == 0, out
+
+    a, b = read_jsonl(tmp_path / "full" / "metrics.jsonl"), read_jsonl(log)
+    assert [a[s]["batch_crc32"] for s in range(1, steps + 1)] == [b[s]["batch_crc32"] for s in range(1, steps + 1)]
+    assert [a[s]["loss"] for s in range(1, steps + 1)] == [b[s]["loss"] for s in range(1, steps + 1)]
+    c = config(data_path)
+    target = jax.eval_shape(lambda: jax.tree.map(jnp.zeros_like, _mini_params(c)))
+    pa = checkpoint.restore_params(tmp_path / "full" / "checkpoints", target)
+    pb = checkpoint.restore_params(tmp_path / "killed" / "checkpoints", target)
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), pa, pb)
+
+
+def _mini_params(c):
+    from sp_jax.models import model as model_lib
+
+    return nn.unbox(jax.eval_shape(lambda: model_lib.init_params(common.model_config_from(c), jax.random.key(0))))
+
+
+@pytest.mark.slow
+def test_mini_config_overfits_a_small_synthetic_set(data_path, tmp_path):
+    c = config(data_path, log_every=5, ckpt_every=1000)
+    c.stage2.num_steps = 60
+    result = trainer.train(c, tmp_path)
+    first, last = result.history[0], result.history[-1]
+    assert last["loss"] < 0.3 * first["loss"], (first["loss"], last["loss"])
+    assert last["token_accuracy"] > 0.8
