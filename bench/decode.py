@@ -1,0 +1,156 @@
+"""Greedy generation of 32 new tokens: sp-jax (`hf.from_pretrained`-style `Model.generate`, i.e. the jitted prefill +
+`while_loop` decode of `sp_jax.generate`) vs HF transformers `generate` with its KV cache, same weights, same prompts,
+batch 1 and 4. Prints one JSON object `{"batch_1": {...}, "batch_4": {...}, ...}`.
+
+    python bench/decode.py          # spec §8.3 small baseline, one 224x224 image + 33-token instruction (T=92)
+    python bench/decode.py --tiny   # microscopic smoke run
+
+Tokens/s = batch x 32 / wall time of one whole `generate` call (prefill included), median after warm-ups. Exactly 32
+tokens are forced on both sides: HF `min_new_tokens=32`, sp-jax `eos_token_id=-1` (an id that never occurs). sp-jax is
+timed twice: `sp_jax_tokens_per_s` through `Model.generate` (numpy in, numpy out, host-side M-RoPE / patch layout and
+shape bucketing included, like HF `generate`), and `sp_jax_jit_tokens_per_s` calling the compiled `generate_jit` on a
+device-resident batch (the loop alone). f32; PyTorch with 2 threads, SDPA attention.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+
+NEW_TOKENS = 32
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tiny", action="store_true", help="microscopic config (smoke test)")
+    p.add_argument("--batches", default="1,4")
+    p.add_argument("--image-size", type=int, default=None)
+    p.add_argument("--instruction-tokens", type=int, default=None)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=None)
+    args = p.parse_args(argv)
+    tiny = args.tiny
+    image_size = args.image_size or (64 if tiny else 224)
+    instr = args.instruction_tokens if args.instruction_tokens is not None else (8 if tiny else 33)
+    repeats = args.repeats or (2 if tiny else 5)
+
+    common.set_torch_threads()
+    import jax  # noqa: PLC0415
+    import jax.numpy as jnp  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+    import torch  # noqa: PLC0415
+
+    from sp_jax import generate as gen  # noqa: PLC0415
+    from sp_jax.hf.api import Model  # noqa: PLC0415
+
+    load_before = common.loadavg()
+    config = common.baseline_config(tiny)
+    common.log("building HF model and converting its weights ...")
+    hf_model, params, config = common.hf_and_params(config)
+    hf_model.eval()
+    model = Model(config, jax.device_put(params))
+    result: dict = {"bench": "decode"}
+
+    def run_batch(b: int) -> dict:
+        hf_batch = common.spatialpoint_batch(config, b, image_size, instr, 0, seed=b, with_answer=False)
+        keys = ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw")
+        np_inputs = {k: hf_batch[k] for k in keys}
+        out = {}
+
+        def sp_generate():
+            out["sp"] = model.generate(**np_inputs, max_new_tokens=NEW_TOKENS, eos_token_id=-1, pad_token_id=0)
+
+        common.log(f"batch {b}: sp-jax ...")
+        sp_t = common.timeit(sp_generate, warmup=args.warmup, repeats=repeats)
+
+        # The compiled loop alone, on a device-resident batch prepared once.
+        batch, deltas, _ = model._prepare(
+            *(np_inputs[k] for k in keys[:2]),
+            np_inputs["pixel_values"],
+            np_inputs["image_grid_thw"],
+            np_inputs["mm_token_type_ids"],
+            "left",
+        )
+        dev_batch, dev_deltas, key = jax.device_put(batch), jnp.asarray(deltas), jax.random.key(0)
+
+        def sp_jit():
+            toks, n = gen.generate_jit(
+                model.params,
+                dev_batch,
+                dev_deltas,
+                key,
+                config=config,
+                max_new_tokens=NEW_TOKENS,
+                eos_ids=(-1,),
+                pad_id=0,
+                sampling=gen.SamplingConfig(),
+            )
+            jax.block_until_ready(toks)
+            assert int(n) == NEW_TOKENS
+
+        jit_t = common.timeit(sp_jit, warmup=args.warmup, repeats=repeats)
+
+        t_inputs = common.torch_inputs(hf_batch, keys)
+
+        def hf_generate():
+            with torch.no_grad():
+                out["hf"] = hf_model.generate(
+                    **t_inputs,
+                    max_new_tokens=NEW_TOKENS,
+                    min_new_tokens=NEW_TOKENS,
+                    do_sample=False,
+                    pad_token_id=0,
+                )
+
+        common.log(f"batch {b}: HF ...")
+        hf_t = common.timeit(hf_generate, warmup=args.warmup, repeats=repeats)
+        t = hf_batch["input_ids"].shape[1]
+        sp_new, hf_new = out["sp"][:, t:], out["hf"][:, t:].numpy()
+        assert sp_new.shape == (b, NEW_TOKENS) and hf_new.shape == (b, NEW_TOKENS), (sp_new.shape, hf_new.shape)
+        n_tok = b * NEW_TOKENS
+        return {
+            "sp_jax_tokens_per_s": n_tok / sp_t["median_s"],
+            "hf_tokens_per_s": n_tok / hf_t["median_s"],
+            "ratio": hf_t["median_s"] / sp_t["median_s"],
+            "sp_jax_jit_tokens_per_s": n_tok / jit_t["median_s"],
+            "jit_ratio": hf_t["median_s"] / jit_t["median_s"],
+            "sp_jax_generate_s": sp_t,
+            "sp_jax_jit_generate_s": jit_t,
+            "hf_generate_s": hf_t,
+            "prompt_tokens": t,
+            "new_tokens": NEW_TOKENS,
+            "greedy_tokens_equal_fraction": float(np.mean(sp_new == hf_new)),
+        }
+
+    for b in (int(x) for x in args.batches.split(",")):
+        result[f"batch_{b}"] = run_batch(b)
+    result.update(
+        config={
+            "tiny": tiny,
+            "image_size": image_size,
+            "instruction_tokens": instr,
+            "vision": {"depth": config.vision.depth, "hidden": config.vision.hidden_size},
+            "text": {
+                "layers": config.text.num_hidden_layers,
+                "hidden": config.text.hidden_size,
+                "vocab": config.text.vocab_size,
+            },
+            "dtype": "float32",
+            "hf_attention": "sdpa",
+            "warmup": args.warmup,
+            "repeats": repeats,
+        },
+        machine=common.machine_info(),
+        loadavg_before=load_before,
+        loadavg_after=common.loadavg(),
+    )
+    common.emit(result)
+
+
+if __name__ == "__main__":
+    main()

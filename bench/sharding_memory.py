@@ -1,0 +1,198 @@
+"""Per-device parameter + optimiser-state bytes on 8 simulated devices: FSDP 8 (`mesh data=1, fsdp=8, tensor=1`) vs
+unsharded, for the 4B config (the Qwen3-VL-4B-Instruct config.json) and the demo config. Prints one JSON object.
+
+    python bench/sharding_memory.py           # 4B + demo, abstract (jax.eval_shape: nothing is allocated)
+    python bench/sharding_memory.py --tiny    # tiny config only (smoke test)
+    python bench/sharding_memory.py --compile-demo   # also compile the demo train step on the mesh and read XLA's
+                                                      # memory analysis (real argument + temp bytes per device)
+
+The state is the trainer's: `TrainState(step, params, opt_state)` of `sp_jax.train.step.init_state` with the stage-2
+optimiser (every parameter trainable: AdamW mu + nu, so the heaviest stage), sharded by `sp_jax.sharding`'s rules via
+`state_shardings`. Per-device bytes are the sum over leaves of the shard shape's bytes on device 0 (the shardings are
+even, so every device holds the same). The target is `per_device / (total / 8) <= 1.1`.
+
+RGB-only models (`depth.input='none'`): the depth tower is not implemented in `models/model.py` yet. SpatialPoint's
+dual-tower model adds a second copy of the vision tower's 415M (4B) parameters, which the same rules shard the same way.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import argparse  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+
+FOUR_B_DIR = "/work/shared/reference/qwen3vl_4b_instruct"
+
+
+def leaf_bytes(shape, dtype) -> int:
+    import numpy as np  # noqa: PLC0415
+
+    return int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+
+
+def state_memory(config, mesh_sizes: dict[str, int]) -> dict:
+    """Abstract TrainState of `config` on a mesh of `mesh_sizes`: total and device-0 bytes of params / opt state."""
+    import jax  # noqa: PLC0415
+    from jax.sharding import NamedSharding  # noqa: PLC0415
+
+    from sp_jax import sharding  # noqa: PLC0415
+    from sp_jax.configs.common import STAGE2, base_config  # noqa: PLC0415
+    from sp_jax.models.model import init_params  # noqa: PLC0415
+    from sp_jax.train import optim  # noqa: PLC0415
+    from sp_jax.train.step import init_state, state_shardings  # noqa: PLC0415
+
+    mesh = sharding.make_mesh(**mesh_sizes)
+    boxed = jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
+    param_sh = sharding.param_shardings(boxed, mesh)
+    abstract_params = sharding.unbox(boxed)
+    opt = optim.make_optimizer(abstract_params, dict(base_config().optim), STAGE2, total_steps=1000)
+    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), abstract_params)
+    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
+    is_sh = lambda x: isinstance(x, NamedSharding)
+
+    def sums(tree, shardings):
+        leaves = jax.tree.leaves(tree)
+        shards = jax.tree.leaves(shardings, is_leaf=is_sh)
+        assert len(leaves) == len(shards), (len(leaves), len(shards))
+        total = per_device = replicated = 0
+        worst = []
+        for leaf, s in zip(leaves, shards, strict=True):
+            full = leaf_bytes(leaf.shape, leaf.dtype)
+            local = leaf_bytes(s.shard_shape(leaf.shape), leaf.dtype)
+            total += full
+            per_device += local
+            if s.is_fully_replicated and mesh.size > 1:
+                replicated += full
+                worst.append((full, str(leaf.shape)))
+        return {
+            "total_bytes": total,
+            "per_device_bytes": per_device,
+            "replicated_bytes": replicated,
+            "largest_replicated": [f"{shape}: {b} B" for b, shape in sorted(worst, reverse=True)[:3]],
+        }
+
+    params = sums(abstract_state.params, state_sh.params)
+    opt_state = sums(abstract_state.opt_state, state_sh.opt_state)
+    total = params["total_bytes"] + opt_state["total_bytes"]
+    per_device = params["per_device_bytes"] + opt_state["per_device_bytes"]
+    n = mesh.size
+    return {
+        "mesh": mesh_sizes,
+        "param_count": sum(int(x.size) for x in jax.tree.leaves(abstract_params)),
+        "params": params,
+        "opt_state": opt_state,
+        "total_bytes": total,
+        "per_device_bytes": per_device,
+        "per_device_gib": per_device / 2**30,
+        "ratio_to_total_over_devices": per_device / (total / n) if n > 1 else 1.0,
+    }
+
+
+def compiled_demo_memory(config_name: str = "demo") -> dict:
+    """Compile the demo train step on the fsdp-8 mesh and read XLA's per-device memory analysis."""
+    import jax  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+    from jax.sharding import NamedSharding, PartitionSpec  # noqa: PLC0415
+
+    from sp_jax import sharding  # noqa: PLC0415
+    from sp_jax.configs import demo  # noqa: PLC0415
+    from sp_jax.configs.common import STAGE2, model_config_from  # noqa: PLC0415
+    from sp_jax.models.model import SpatialPointModel, init_params  # noqa: PLC0415
+    from sp_jax.train import optim  # noqa: PLC0415
+    from sp_jax.train.step import ModelFns, init_state, make_train_step, state_shardings  # noqa: PLC0415
+
+    c = demo.get_config("rgb_only")
+    cfg = model_config_from(c)
+    b = c.train.batch_size
+    mesh = sharding.make_mesh(data=1, fsdp=8, tensor=1)
+    boxed = jax.eval_shape(lambda: init_params(cfg, jax.random.key(0)))
+    param_sh = sharding.param_shardings(boxed, mesh)
+    abstract_params = sharding.unbox(boxed)
+    opt = optim.make_optimizer(abstract_params, dict(c.optim), STAGE2, total_steps=1000)
+    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), abstract_params)
+    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
+    hf_batch = common.spatialpoint_batch(cfg, b, c.data.image_size, 20, 20)
+    micro = common.sp_jax_train_batch(cfg, hf_batch)
+    stacked = jax.tree.map(lambda x: np.asarray(x)[None], micro)
+    stacked_sh = jax.tree.map(
+        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
+    )
+    module = SpatialPointModel(cfg)
+    fns = ModelFns(
+        lambda p, x: module.apply({"params": p}, x), lambda p, h: module.apply({"params": p}, h, method="logits")
+    )
+    step = make_train_step(fns, opt, state_sh, stacked_sh, c.data.max_answer_tokens)
+    state_arg = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, state_sh)
+    batch_arg = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), stacked, stacked_sh)
+    mem = step.lower(state_arg, batch_arg).compile().memory_analysis()
+    batch_shards = jax.tree.leaves(stacked_sh, is_leaf=lambda x: isinstance(x, NamedSharding))
+    batch_bytes = sum(
+        leaf_bytes(s.shard_shape(x.shape), x.dtype) for x, s in zip(jax.tree.leaves(stacked), batch_shards, strict=True)
+    )
+    return {
+        "batch": b,
+        "seq_len": int(micro["input_ids"].shape[1]),
+        "argument_bytes": int(mem.argument_size_in_bytes),
+        "argument_bytes_minus_batch": int(mem.argument_size_in_bytes) - batch_bytes,
+        "output_bytes": int(mem.output_size_in_bytes),
+        "temp_bytes": int(mem.temp_size_in_bytes),
+        "alias_bytes": int(mem.alias_size_in_bytes),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tiny", action="store_true", help="the bench's tiny config only (smoke test)")
+    p.add_argument("--compile-demo", action="store_true")
+    args = p.parse_args(argv)
+
+    import jax  # noqa: PLC0415
+
+    from sp_jax.configs import demo  # noqa: PLC0415
+    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
+    from sp_jax.models.config import ModelConfig  # noqa: PLC0415
+
+    if jax.device_count() < 8:
+        raise SystemExit(f"needs 8 devices, got {jax.device_count()} (XLA_FLAGS was set after jax was imported?)")
+    configs = {}
+    if args.tiny:
+        configs["tiny"] = common.baseline_config(tiny=True)
+    else:
+        configs["4b"] = ModelConfig.from_json(FOUR_B_DIR).replace(depth={"input": "none"})
+        configs["demo"] = model_config_from(demo.get_config("rgb_only"))
+    result: dict = {"bench": "sharding_memory", "devices": jax.device_count(), "state": "params + AdamW (stage 2)"}
+    for name, cfg in configs.items():
+        common.log(f"{name}: abstract state ...")
+        fsdp = state_memory(cfg, {"data": 1, "fsdp": 8, "tensor": 1})
+        single = state_memory(cfg.replace(), {"data": 1, "fsdp": 1, "tensor": 1, "devices": jax.devices()[:1]})
+        result[name] = {
+            "param_count": fsdp["param_count"],
+            "total_bytes": fsdp["total_bytes"],
+            "unsharded_per_device_bytes": single["per_device_bytes"],
+            "fsdp8_per_device_bytes": fsdp["per_device_bytes"],
+            "fsdp8_per_device_gib": fsdp["per_device_gib"],
+            "unsharded_per_device_gib": single["per_device_gib"],
+            "ratio_to_total_over_8": fsdp["ratio_to_total_over_devices"],
+            "fsdp8_params_per_device_bytes": fsdp["params"]["per_device_bytes"],
+            "fsdp8_opt_state_per_device_bytes": fsdp["opt_state"]["per_device_bytes"],
+            "fsdp8_replicated_bytes": fsdp["params"]["replicated_bytes"] + fsdp["opt_state"]["replicated_bytes"],
+            "fsdp8_largest_replicated_params": fsdp["params"]["largest_replicated"],
+        }
+    if args.compile_demo and not args.tiny:
+        common.log("demo: compiling the fsdp-8 train step for XLA's memory analysis ...")
+        result["demo_compiled_fsdp8"] = compiled_demo_memory()
+    result["machine"] = common.machine_info()
+    common.emit(result)
+
+
+if __name__ == "__main__":
+    main()

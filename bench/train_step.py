@@ -1,0 +1,214 @@
+"""One optimiser step: sp-jax's real train step (`sp_jax.train.step.make_train_step`) vs HF transformers
+`Qwen3VLForConditionalGeneration` + `torch.optim.AdamW`, same weights, same SpatialPoint-shaped batch. Prints one JSON
+object.
+
+    python bench/train_step.py            # spec §8.3 small baseline: B=4, one 224x224 image, T=113, 21 answer tokens
+    python bench/train_step.py --tiny     # microscopic smoke run (seconds)
+
+Both sides do the same optimiser step: loss on the answer tokens only (mean over them), global-norm clipping at 1.0,
+AdamW (lr 1e-5, b=(0.9, 0.999), eps 1e-8, no weight decay), f32, RGB-only Qwen3-VL (`depth.input='none'`). PyTorch
+runs with `torch.set_num_threads(2)`; XLA:CPU with its defaults (one device, its own thread pool over all cores).
+
+FLOPs (qwen3vl_spec §7.4, multiply-add = 2, training = 3x forward) count what each side computes: sp-jax applies the
+151936-wide LM head only at the `max_answer_tokens` gathered positions, HF at every position. `achieved_flops_per_s`
+is sp-jax's counted FLOPs per step over its median step time; `matmul_peak_flops_per_s` is the best rate of a large
+jitted f32 matmul in the same process; `fraction_of_peak` is their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
+
+
+def flops_per_sample(config, seq_len: int, head_positions: int, patches: int) -> dict[str, float]:
+    text = common.text_forward_flops(config, seq_len, head_positions)
+    vision = common.vision_forward_flops(config, patches)
+    forward = sum(text.values()) + vision
+    return {
+        "train": 3.0 * forward,
+        "forward": forward,
+        "forward_lm_head": text["lm_head"],
+        "forward_decoder": text["layers"] + text["attention"],
+        "forward_vision": vision,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--tiny", action="store_true", help="microscopic config and batch (smoke test)")
+    p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--image-size", type=int, default=None)
+    p.add_argument("--instruction-tokens", type=int, default=None)
+    p.add_argument("--answer-tokens", type=int, default=20)
+    p.add_argument("--max-answer-tokens", type=int, default=24, help="sp-jax's static number of logit positions")
+    p.add_argument("--warmup", type=int, default=None)
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--matmul-n", type=int, default=None)
+    p.add_argument("--remat", default="none", help="sp-jax runtime.remat_policy")
+    p.add_argument("--no-scan", action="store_true", help="sp-jax runtime.scan_layers=False")
+    p.add_argument("--skip-hf", action="store_true", help="sp-jax only (profiling); the ratio keys are null")
+    p.add_argument("--profile-dir", default="", help="write a jax.profiler trace of 2 timed sp-jax steps here")
+    args = p.parse_args(argv)
+
+    tiny = args.tiny
+    batch = args.batch or (2 if tiny else 4)
+    image_size = args.image_size or (64 if tiny else 224)
+    instr = args.instruction_tokens if args.instruction_tokens is not None else (8 if tiny else 33)
+    warmup = args.warmup if args.warmup is not None else (1 if tiny else 3)
+    repeats = args.repeats or (2 if tiny else 5)
+    matmul_n = args.matmul_n or (256 if tiny else 2048)
+
+    common.set_torch_threads()
+    import jax  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+    import torch  # noqa: PLC0415
+    from jax.sharding import NamedSharding, PartitionSpec  # noqa: PLC0415
+
+    from sp_jax import sharding  # noqa: PLC0415
+    from sp_jax.configs.common import STAGE2, base_config  # noqa: PLC0415
+    from sp_jax.models.model import SpatialPointModel, check_batch, init_params  # noqa: PLC0415
+    from sp_jax.train import optim  # noqa: PLC0415
+    from sp_jax.train.step import ModelFns, init_state, make_train_step, state_shardings  # noqa: PLC0415
+
+    load_before = common.loadavg()
+    config = common.baseline_config(tiny)
+    config = config.replace(runtime={"remat_policy": args.remat, "scan_layers": not args.no_scan})
+    common.log("building HF model and converting its weights ...")
+    hf_model, params, config = common.hf_and_params(config)
+    hf_batch = common.spatialpoint_batch(config, batch, image_size, instr, args.answer_tokens)
+    micro = common.sp_jax_train_batch(config, hf_batch)
+    check_batch(micro, config)
+    seq_len = micro["input_ids"].shape[1]
+    supervised = int(micro["loss_mask"].sum(axis=1).max())
+    k = args.max_answer_tokens
+    if supervised > k:
+        raise SystemExit(f"--max-answer-tokens {k} < {supervised} supervised tokens per row")
+    patches = (image_size // config.vision.patch_size) ** 2
+
+    # --- sp-jax: the project's train step, single device ------------------------------------------------------------
+    optim_cfg = dict(base_config().optim)
+    optim_cfg.update(lr=1e-5, warmup_frac=0.0, weight_decay=0.0, clip_norm=1.0)
+    mesh = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
+    boxed = jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
+    param_sh = sharding.param_shardings(boxed, mesh)
+    opt = optim.make_optimizer(params, optim_cfg, STAGE2, total_steps=10_000)
+    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), params)
+    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
+    state = jax.jit(lambda p: init_state(p, opt), out_shardings=state_sh)(jax.device_put(params))
+    module = SpatialPointModel(config)
+    fns = ModelFns(
+        hidden=lambda p, b: module.apply({"params": p}, b),
+        logits=lambda p, h: module.apply({"params": p}, h, method="logits"),
+    )
+    stacked = jax.tree.map(lambda x: np.asarray(x)[None], micro)  # grad_accum = 1
+    stacked_sh = jax.tree.map(
+        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
+    )
+    step_fn = make_train_step(fns, opt, state_sh, stacked_sh, k)
+    device_batch = jax.device_put(stacked, stacked_sh)
+
+    holder = {"state": state, "metrics": None}
+
+    def sp_step():
+        holder["state"], holder["metrics"] = step_fn(holder["state"], device_batch)
+        jax.block_until_ready(holder["metrics"])
+
+    common.log("sp-jax: compiling + first step ...")
+    sp_step()
+    sp_first_loss = float(holder["metrics"]["loss"])
+    sp_t = common.timeit(sp_step, warmup=max(warmup - 1, 0), repeats=repeats)
+    if args.profile_dir:
+        with jax.profiler.trace(args.profile_dir):
+            sp_step()
+            sp_step()
+    holder.clear()  # frees the sp-jax state before the HF run
+
+    # --- HF transformers + torch AdamW ------------------------------------------------------------------------------
+    hf_t, hf_first_loss = None, None
+    if not args.skip_hf:
+        hf_model.train()
+        torch_opt = torch.optim.AdamW(hf_model.parameters(), lr=1e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
+        inputs = common.torch_inputs(
+            hf_batch, ("input_ids", "attention_mask", "mm_token_type_ids", "pixel_values", "image_grid_thw", "labels")
+        )
+        losses = []
+
+        def hf_step():
+            out = hf_model(**inputs)
+            out.loss.backward()
+            torch.nn.utils.clip_grad_norm_(hf_model.parameters(), 1.0)
+            torch_opt.step()
+            torch_opt.zero_grad(set_to_none=True)
+            losses.append(float(out.loss.detach()))
+
+        common.log("HF: warm-up + timed steps ...")
+        hf_t = common.timeit(hf_step, warmup=warmup, repeats=repeats)
+        hf_first_loss = losses[0]
+
+    peak = common.matmul_peak(matmul_n)
+    load_after = common.loadavg()
+
+    sp_flops = flops_per_sample(config, seq_len, k, patches)
+    hf_flops = flops_per_sample(config, seq_len, seq_len, patches)
+    useful = flops_per_sample(config, seq_len, supervised, patches)
+    sp_rate = batch / sp_t["median_s"]
+    achieved = sp_flops["train"] * batch / sp_t["median_s"]
+    result = {
+        "bench": "train_step",
+        "sp_jax_samples_per_s": sp_rate,
+        "hf_samples_per_s": batch / hf_t["median_s"] if hf_t else None,
+        "ratio": sp_rate / (batch / hf_t["median_s"]) if hf_t else None,
+        "achieved_flops_per_s": achieved,
+        "matmul_peak_flops_per_s": peak["best_flops_per_s"],
+        "fraction_of_peak": achieved / peak["best_flops_per_s"],
+        "sp_jax_step_s": sp_t,
+        "hf_step_s": hf_t,
+        "hf_achieved_flops_per_s": hf_flops["train"] * batch / hf_t["median_s"] if hf_t else None,
+        "matmul": peak,
+        "flops_counted": (
+            "spec 7.4, multiply-add=2, train=3x forward; decoder over all T tokens (causal attention S/2 keys), vision "
+            "tower over all patches, LM head at sp-jax's max_answer_tokens gathered positions (sp_jax) or at all T "
+            "positions (hf); useful = LM head at the supervised positions only"
+        ),
+        "flops_per_sample": {"sp_jax": sp_flops, "hf": hf_flops, "useful": useful},
+        "initial_loss": {"sp_jax": sp_first_loss, "hf": hf_first_loss},
+        "config": {
+            "tiny": tiny,
+            "batch": batch,
+            "image_size": image_size,
+            "patches_per_image": patches,
+            "image_tokens": patches // config.vision.spatial_merge_size**2,
+            "seq_len": seq_len,
+            "supervised_tokens_per_sample": supervised,
+            "max_answer_tokens": k,
+            "params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
+            "vision": {"depth": config.vision.depth, "hidden": config.vision.hidden_size},
+            "text": {
+                "layers": config.text.num_hidden_layers,
+                "hidden": config.text.hidden_size,
+                "vocab": config.text.vocab_size,
+                "tied": config.tie_word_embeddings,
+            },
+            "runtime": {"scan_layers": config.runtime.scan_layers, "remat": config.runtime.remat_policy},
+            "dtype": "float32",
+            "optimizer": "AdamW lr 1e-5, clip 1.0, wd 0",
+            "hf_attention": "sdpa",
+            "warmup": warmup,
+            "repeats": repeats,
+        },
+        "machine": common.machine_info(),
+        "loadavg_before": load_before,
+        "loadavg_after": load_after,
+    }
+
+    common.emit(result)
+
+
+if __name__ == "__main__":
+    main()
