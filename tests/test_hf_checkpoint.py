@@ -276,3 +276,20 @@ def test_convert_cli_round_trip(untied, tmp_path, capsys):
     assert load_file(tmp_path / "bf16" / "model.safetensors")["lm_head.weight"].dtype == np.dtype("bfloat16")
     assert cli.main(["convert", str(tmp_path / "nowhere"), str(tmp_path / "x"), "--to", "hf"]) == 1
     assert "nowhere: not a folder" in capsys.readouterr().err
+
+
+def test_spatialpoint_config_over_a_plain_folder_copies_the_rgb_tower(tied, tmp_path):
+    config, _, folder = tied
+    sp_config = config.replace(depth={"input": "spatialbot", "tower": "dual"})
+    loaded_config, params = checkpoint.load_hf_folder(folder, config=sp_config)
+    assert loaded_config == sp_config
+    for a, b in zip(jax.tree.leaves(params["depth_visual"]), jax.tree.leaves(params["visual"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Exported, the depth tower gets its own tensors, and reloads from them.
+    out = checkpoint.save_hf_folder(sp_config, params, tmp_path / "sp")
+    names = set(load_file(out / "model.safetensors"))
+    assert "model.depth_visual.blocks.0.attn.qkv.weight" in names
+    assert json.loads((out / "config.json").read_text())["spatialpoint"]["tower"] == "dual"
+    reloaded_config, reloaded = checkpoint.load_hf_folder(out)
+    assert reloaded_config == sp_config
+    assert jax.tree.structure(reloaded) == jax.tree.structure(params)

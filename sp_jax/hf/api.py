@@ -140,7 +140,10 @@ class Model:
         image_grid_thw: Any = None,
         mm_token_type_ids: Any = None,
     ) -> np.ndarray:
-        """float32 logits [B, T, V], as HF `Qwen3VLForConditionalGeneration(...).logits` (padding rows included)."""
+        """float32 logits [B, T, V], as HF `Qwen3VLForConditionalGeneration(...).logits`.
+
+        Rows at padding positions (attention_mask 0) are returned but mean nothing, as in HF.
+        """
         batch, _, extra = self._prepare(
             input_ids, attention_mask, pixel_values, image_grid_thw, mm_token_type_ids, "right"
         )
@@ -209,7 +212,8 @@ def from_pretrained(
     mesh: jax.sharding.Mesh | None = None,
 ) -> Model:
     """Load an HF Qwen3-VL folder (or an sp-jax folder). With `mesh`, parameters land sharded by the logical-axis
-    rules of `sp_jax.sharding` (each tensor placed straight into its shards)."""
+    rules of `sp_jax.sharding` (each tensor placed straight into its shards); inputs are replicated and XLA
+    propagates the parameter shardings through the forward."""
     folder = Path(path)
     shardings = None
     if mesh is not None:

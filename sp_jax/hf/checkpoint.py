@@ -300,17 +300,29 @@ def _set_path(tree: dict[str, Any], path: tuple[str, ...], value: Any) -> None:
 
 
 def load_hf_folder(
-    path: str | os.PathLike, shardings: Any = None, dtype: Any = np.float32
+    path: str | os.PathLike,
+    shardings: Any = None,
+    dtype: Any = np.float32,
+    config: ModelConfig | None = None,
 ) -> tuple[ModelConfig, dict[str, Any]]:
     """An HF Qwen3-VL folder (config.json + one or many safetensors shards) → (config, params).
 
-    `shardings`, a tree of `jax.sharding.Sharding` shaped like the params (e.g. `sharding.param_shardings`), places
-    every leaf straight into its target sharding; None puts everything on the default device.
+    Args:
+      path: the folder.
+      shardings: a tree of `jax.sharding.Sharding` shaped like the params (e.g. `sharding.param_shardings`); every
+        leaf is placed straight into its target sharding. None puts everything on the default device.
+      dtype: parameter dtype.
+      config: load into this config instead of the folder's `config.json` (e.g. a SpatialPoint config over a plain
+        Qwen3-VL folder). A dual depth tower missing from the folder is initialised as a copy of the RGB tower.
     """
     folder = Path(path)
-    config = ModelConfig.from_json(folder)
-    specs = tensor_specs(config)
+    folder_config = ModelConfig.from_json(folder)
+    config = folder_config if config is None else config
     files = _weight_map(folder)
+    specs = tensor_specs(config)
+    if any(s.path[0] == "depth_visual" for s in specs) and not any(n.startswith("model.depth_visual.") for n in files):
+        specs = [s for s in specs if s.path[0] != "depth_visual"]
+        specs += [dataclasses.replace(s, path=("depth_visual", *s.path[1:])) for s in vision_specs(config.vision)]
     _check_names(specs, set(files), config, folder)
     dtype = np.dtype(dtype)
     params: dict[str, Any] = {}
