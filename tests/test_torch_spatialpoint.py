@@ -205,12 +205,12 @@ def test_placeholder_count_mismatch_is_a_clear_error(stock, other_tower, inputs)
 
 
 def test_generate_matches_teacher_forced_forward(stock, other_tower, inputs):
-    """KV-cache decoding continues the depth-aware positions (rope deltas) and encodes depth only at prefill."""
+    """KV-cache decoding continues the depth-aware positions (rope deltas) and encodes depth only at prefill; the
+    token types M-RoPE needs are derived from the ids (stock generate would silently use 1D positions without them)."""
     model = _spatialpoint(stock, other_tower, positions="aligned")
     with torch.no_grad():
         out = model.generate(
             **inputs,
-            mm_token_type_ids=(inputs["input_ids"] == IMG).int(),
             max_new_tokens=3,
             do_sample=False,
             output_logits=True,

@@ -248,6 +248,15 @@ class SpatialPointForConditionalGeneration(hf.Qwen3VLForConditionalGeneration):
             **kwargs,
         )
 
+    def _prepare_position_ids_for_generation(self, inputs_tensor: torch.Tensor, model_kwargs: dict[str, Any]):
+        # Stock Qwen3-VL falls back to 1D text positions when `mm_token_type_ids` is missing; the types are a
+        # function of the ids here (and the sp-jax processor does not produce them), so fill them in.
+        ids = model_kwargs.get("input_ids", inputs_tensor)
+        if model_kwargs.get("mm_token_type_ids") is None and ids.ndim == 2 and not ids.is_floating_point():
+            types = token_types(_numpy(ids), self.model.sp_config)
+            model_kwargs["mm_token_type_ids"] = torch.from_numpy(types).to(ids.device)
+        return super()._prepare_position_ids_for_generation(inputs_tensor, model_kwargs)
+
     def prepare_inputs_for_generation(self, *args: Any, is_first_iteration: bool | None = False, **kwargs: Any):
         inputs = super().prepare_inputs_for_generation(*args, is_first_iteration=is_first_iteration, **kwargs)
         # Like pixel_values: the depth segment is encoded once, at prefill; decode steps only see new text tokens.
