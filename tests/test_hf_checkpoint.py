@@ -249,6 +249,11 @@ def test_sp_jax_folder_round_trip(tied, tmp_path):
     assert config2.replace(depth=config.depth) == config
     for a, b in zip(jax.tree.leaves(params2), jax.tree.leaves(params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    cfg = json.loads((out / "config.json").read_text())
+    cfg["text_config"]["intermediate_size"] = 96
+    (out / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match=r"params/language_model/layers/mlp/down_proj/kernel has shape \[3, 128, 64\]"):
+        checkpoint.load_sp_jax_folder(out)
 
 
 def test_convert_cli_round_trip(untied, tmp_path, capsys):

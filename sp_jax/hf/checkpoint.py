@@ -477,7 +477,7 @@ def load_sp_jax_folder(path: str | os.PathLike, shardings: Any = None) -> tuple[
     expected = {spec.path: spec.leaf_shape for spec in tensor_specs(config)}
     with ocp.StandardCheckpointer() as ckptr:
         meta = ckptr.metadata((folder / "params").absolute())
-        tree = meta.item_metadata.tree if hasattr(meta, "item_metadata") else meta
+        tree = meta.item_metadata.tree  # nested dict of ArrayMetadata (shape, dtype)
         flat = {tuple(k.key for k in kp): v for kp, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
         problems = [f"missing params/{'/'.join(p)}" for p in expected if p not in flat]
         problems += [f"unexpected params/{'/'.join(p)}" for p in flat if p not in expected]
