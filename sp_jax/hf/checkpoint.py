@@ -229,7 +229,7 @@ def _check_names(specs: list[TensorSpec], present: set[str], config: ModelConfig
         if names
     ]
     if problems:
-        raise ValueError(f"{folder}: checkpoint does not match its config.json: " + "; ".join(problems))
+        raise ValueError(f"{folder}: checkpoint does not match the model config: " + "; ".join(problems))
 
 
 class _Reader:
@@ -260,7 +260,11 @@ def _index_key(index: tuple[slice, ...], shape: tuple[int, ...]) -> tuple[tuple[
 def _build_leaf(
     spec: TensorSpec, reader: _Reader, dtype: np.dtype, sharding: jax.sharding.Sharding | None
 ) -> jax.Array:
-    """One leaf, each distinct device shard assembled from its layers' tensors (never the whole checkpoint)."""
+    """One leaf, each distinct device shard assembled layer by layer from its HF tensors.
+
+    Peak host memory is one leaf (its distinct shards); a stacked leaf's tensors are re-read (memory-mapped) once per
+    distinct shard along the non-layer axes, the price of never materialising more than that.
+    """
 
     def host_slice(index: tuple[slice, ...]) -> np.ndarray:
         if spec.layers is None:
