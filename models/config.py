@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -56,17 +57,18 @@ class VisionConfig:
 
     def __post_init__(self) -> None:
         if self.hidden_size % self.num_heads:
-            raise ValueError(f"vision_config: hidden_size {self.hidden_size} not divisible by num_heads {self.num_heads}")
-        bad = [i for i in self.deepstack_visual_indexes if not 0 <= i < self.depth]
-        if bad:
-            raise ValueError(f"vision_config.deepstack_visual_indexes {bad} outside [0, depth={self.depth})")
-        if list(self.deepstack_visual_indexes) != sorted(set(self.deepstack_visual_indexes)):
-            raise ValueError(f"vision_config.deepstack_visual_indexes {self.deepstack_visual_indexes} must be increasing")
+            raise ValueError(
+                f"vision_config: hidden_size {self.hidden_size} not divisible by num_heads {self.num_heads}"
+            )
+        ds = self.deepstack_visual_indexes
+        if [i for i in ds if not 0 <= i < self.depth]:
+            raise ValueError(f"vision_config.deepstack_visual_indexes = {ds}: outside [0, depth={self.depth})")
+        if list(ds) != sorted(set(ds)):
+            raise ValueError(f"vision_config.deepstack_visual_indexes = {ds}: must be strictly increasing")
         if self.head_dim % 4:
-            raise ValueError(f"vision_config: head_dim {self.head_dim} must be a multiple of 4 (2D rope)")
-        side = int(round(self.num_position_embeddings**0.5))
-        if side * side != self.num_position_embeddings:
-            raise ValueError(f"vision_config.num_position_embeddings {self.num_position_embeddings} is not a square")
+            raise ValueError(f"vision head_dim = {self.head_dim}: the 2D rope needs a multiple of 4")
+        if math.isqrt(self.num_position_embeddings) ** 2 != self.num_position_embeddings:
+            raise ValueError(f"vision_config.num_position_embeddings = {self.num_position_embeddings} is not a square")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +96,9 @@ class TextConfig:
                 f"num_key_value_heads {self.num_key_value_heads}"
             )
         if sum(self.mrope_section) != self.head_dim // 2:
-            raise ValueError(f"text_config: mrope_section {self.mrope_section} must sum to head_dim/2 = {self.head_dim // 2}")
+            raise ValueError(
+                f"text_config: mrope_section {self.mrope_section} must sum to head_dim/2 = {self.head_dim // 2}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,7 +201,11 @@ class ModelConfig:
             }
         )
         depth = DepthConfig(**d["spatialpoint"]) if "spatialpoint" in d else DepthConfig(input="none")
-        top = {k: d[k] for k in ("image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id") if k in d}
+        top = {
+            k: d[k]
+            for k in ("image_token_id", "video_token_id", "vision_start_token_id", "vision_end_token_id")
+            if k in d
+        }
         return cls(vision=vision, text=text, depth=depth, tie_word_embeddings=tie, **top)
 
     @classmethod
@@ -214,10 +222,14 @@ class ModelConfig:
     def to_hf_dict(self) -> dict[str, Any]:
         """A `config.json` for transformers 5.x. The `spatialpoint` key is present only when depth is enabled."""
         v, t = self.vision, self.text
-        vision = {f.name: getattr(v, f.name) for f in dataclasses.fields(v) if f.name not in ("rope_theta", "layer_norm_eps")}
+        vision = {
+            f.name: getattr(v, f.name) for f in dataclasses.fields(v) if f.name not in ("rope_theta", "layer_norm_eps")
+        }
         vision["deepstack_visual_indexes"] = list(v.deepstack_visual_indexes)
         vision["model_type"] = "qwen3_vl"
-        text = {f.name: getattr(t, f.name) for f in dataclasses.fields(t) if f.name not in ("rope_theta", "mrope_section")}
+        text = {
+            f.name: getattr(t, f.name) for f in dataclasses.fields(t) if f.name not in ("rope_theta", "mrope_section")
+        }
         text.update(
             model_type="qwen3_vl_text",
             hidden_act="silu",

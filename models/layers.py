@@ -48,6 +48,33 @@ class RMSNorm(nn.Module):
         return y * scale.astype(x.dtype)
 
 
+class Einsum(nn.Module):
+    """A projection `einsum(eqn, x, kernel) [+ bias]` whose kernel keeps its multi-axis shape and logical names.
+
+    flax's `DenseGeneral` initialises a flattened 2-D kernel, so multi-axis logical names (e.g. `[D, 3, nv, dv]`)
+    break under `nn.logical_axis_rules`; this module creates the parameter in its final shape.
+    """
+
+    eqn: str
+    shape: tuple[int, ...]
+    axes: tuple[str, ...]
+    bias_axes: tuple[str, ...] | None = None  # None: no bias; else the bias has the output axes' names
+    kernel_init: nn.initializers.Initializer = nn.initializers.lecun_normal()
+    dtype: jnp.dtype = jnp.float32
+    param_dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        init = nn.with_logical_partitioning(self.kernel_init, self.axes)
+        kernel = self.param("kernel", init, self.shape, self.param_dtype)
+        y = jnp.einsum(self.eqn, x.astype(self.dtype), kernel.astype(self.dtype))
+        if self.bias_axes is None:
+            return y
+        bias_shape = y.shape[y.ndim - len(self.bias_axes) :]
+        bias_init = nn.with_logical_partitioning(nn.initializers.zeros, self.bias_axes)
+        return y + self.param("bias", bias_init, bias_shape, self.param_dtype).astype(self.dtype)
+
+
 def rotate_half(x: jax.Array) -> jax.Array:
     """`[x1, x2] -> [-x2, x1]` over the last axis (dim d pairs with d + H/2)."""
     x1, x2 = jnp.split(x, 2, axis=-1)

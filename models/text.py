@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sp_jax.models.config import ModelConfig, TextConfig
-from sp_jax.models.layers import RMSNorm, apply_rope, attention, causal_mask, remat, segment_mask
+from sp_jax.models.layers import Einsum, RMSNorm, apply_rope, attention, causal_mask, remat, segment_mask
 
 Array = jax.Array
 _INIT = nn.initializers.normal(0.02)  # HF initializer_range
@@ -56,19 +56,10 @@ def _dtype(config: ModelConfig) -> jnp.dtype:
     return jnp.dtype(config.runtime.dtype)
 
 
-class _Proj(nn.Module):
-    """A bias-free projection `einsum(eqn, x, kernel)` with a logically partitioned kernel."""
-
-    eqn: str
-    shape: tuple[int, ...]
-    axes: tuple[str, ...]
-    dtype: Any
-    param_dtype: Any
-
-    @nn.compact
-    def __call__(self, x: Array) -> Array:
-        kernel = self.param("kernel", nn.with_logical_partitioning(_INIT, self.axes), self.shape, self.param_dtype)
-        return jnp.einsum(self.eqn, x.astype(self.dtype), kernel.astype(self.dtype))
+def _proj(config: ModelConfig, name: str, eqn: str, shape: tuple[int, ...], axes: tuple[str, ...]) -> Einsum:
+    """A bias-free decoder projection (Qwen3 has `attention_bias=False`)."""
+    pdt = jnp.dtype(config.runtime.param_dtype)
+    return Einsum(eqn, shape, axes, kernel_init=_INIT, dtype=_dtype(config), param_dtype=pdt, name=name)
 
 
 def mrope(positions: Array, config: TextConfig) -> tuple[Array, Array]:
@@ -108,9 +99,9 @@ class _Attention(nn.Module):
     def __call__(
         self, x: Array, rope: tuple[Array, Array], mask: Array, layer_cache: tuple[Array, Array] | None, index: Array
     ) -> tuple[Array, tuple[Array, Array] | None]:
-        t, dtype, pdt = self.config.text, _dtype(self.config), jnp.dtype(self.config.runtime.param_dtype)
+        t, dtype = self.config.text, _dtype(self.config)
         d, n, k, h = t.hidden_size, t.num_attention_heads, t.num_key_value_heads, t.head_dim
-        proj = lambda name, eqn, shape, axes: _Proj(eqn, shape, axes, dtype, pdt, name=name)
+        proj = lambda name, eqn, shape, axes: _proj(self.config, name, eqn, shape, axes)
         q = proj("q_proj", "BTD,DNH->BTNH", (d, n, h), ("embed", "heads", "head_dim"))(x)
         key = proj("k_proj", "BTD,DKH->BTKH", (d, k, h), ("embed", "kv_heads", "head_dim"))(x)
         value = proj("v_proj", "BTD,DKH->BTKH", (d, k, h), ("embed", "kv_heads", "head_dim"))(x)
@@ -132,11 +123,12 @@ class _Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
-        t, dtype, pdt = self.config.text, _dtype(self.config), jnp.dtype(self.config.runtime.param_dtype)
+        t = self.config.text
         d, f = t.hidden_size, t.intermediate_size
-        gate = _Proj("BTD,DF->BTF", (d, f), ("embed", "mlp"), dtype, pdt, name="gate_proj")(x)
-        up = _Proj("BTD,DF->BTF", (d, f), ("embed", "mlp"), dtype, pdt, name="up_proj")(x)
-        return _Proj("BTF,FD->BTD", (f, d), ("mlp", "embed"), dtype, pdt, name="down_proj")(nn.silu(gate) * up)
+        proj = lambda name, eqn, shape, axes: _proj(self.config, name, eqn, shape, axes)
+        gate = proj("gate_proj", "BTD,DF->BTF", (d, f), ("embed", "mlp"))(x)
+        up = proj("up_proj", "BTD,DF->BTF", (d, f), ("embed", "mlp"))(x)
+        return proj("down_proj", "BTF,FD->BTD", (f, d), ("mlp", "embed"))(nn.silu(gate) * up)
 
 
 class _DecoderLayer(nn.Module):

@@ -20,6 +20,7 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
 from sp_jax.models import layers
 from sp_jax.models.config import ModelConfig, VisionConfig
 
@@ -48,10 +49,12 @@ class _Attention(nn.Module):
     def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> jax.Array:
         """x `[N, D]`, cos/sin `[N, dv]` float32, mask `[1, 1, N, N]` bool → `[N, D]`."""
         c = self.config
-        qkv = nn.DenseGeneral(
-            (3, c.num_heads, c.head_dim),
-            kernel_init=_dense_init(("vit_embed", "vit_qkv", "vit_heads", "vit_head_dim")),
-            bias_init=_bias_init(("vit_qkv", "vit_heads", "vit_head_dim")),
+        qkv = layers.Einsum(
+            "ND,DCnh->NCnh",
+            (c.hidden_size, 3, c.num_heads, c.head_dim),
+            ("vit_embed", "vit_qkv", "vit_heads", "vit_head_dim"),
+            bias_axes=("vit_qkv", "vit_heads", "vit_head_dim"),
+            kernel_init=nn.initializers.lecun_normal(in_axis=0, out_axis=(1, 2, 3)),
             dtype=self.dtype,
             param_dtype=self.param_dtype,
             name="qkv",
@@ -60,11 +63,12 @@ class _Attention(nn.Module):
         q = layers.apply_rope(q, cos[:, None], sin[:, None]).astype(self.dtype)
         k = layers.apply_rope(k, cos[:, None], sin[:, None]).astype(self.dtype)
         out = layers.attention(q[None], k[None], v[None], mask)[0]  # [N, nv, dv]
-        return nn.DenseGeneral(
-            c.hidden_size,
-            axis=(-2, -1),
-            kernel_init=_dense_init(("vit_heads", "vit_head_dim", "vit_embed")),
-            bias_init=_bias_init(("vit_embed",)),
+        return layers.Einsum(
+            "Nnh,nhD->ND",
+            (c.num_heads, c.head_dim, c.hidden_size),
+            ("vit_heads", "vit_head_dim", "vit_embed"),
+            bias_axes=("vit_embed",),
+            kernel_init=nn.initializers.lecun_normal(in_axis=(0, 1), out_axis=2),
             dtype=self.dtype,
             param_dtype=self.param_dtype,
             name="proj",
@@ -174,11 +178,6 @@ class VisionTower(nn.Module):
         v, rt = self.config.vision, self.config.runtime
         if v.hidden_act not in _ACTIVATIONS:
             raise ValueError(f"vision_config.hidden_act = {v.hidden_act!r}; supported: {sorted(_ACTIVATIONS)}")
-        ds = v.deepstack_visual_indexes
-        if list(ds) != sorted(set(ds)):
-            raise ValueError(f"vision_config.deepstack_visual_indexes = {ds}: must be strictly increasing")
-        if v.head_dim % 4:
-            raise ValueError(f"vision head_dim = {v.head_dim}: the 2D rope needs a multiple of 4")
         self._dtype = jnp.dtype(rt.dtype)
         self._param_dtype = jnp.dtype(rt.param_dtype)
         kw = dict(dtype=self._dtype, param_dtype=self._param_dtype)
@@ -197,7 +196,7 @@ class VisionTower(nn.Module):
         )
         self.blocks = layers.remat(_Block, rt.remat_policy, prevent_cse=False)(v, name="blocks", **kw)
         self.merger = _PatchMerger(v, postshuffle=False, **kw)
-        if ds:
+        if v.deepstack_visual_indexes:
             merger_stack = nn.vmap(
                 _PatchMerger,
                 variable_axes={"params": 0},

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from sp_jax.models.config import VisionConfig
 
 
@@ -96,9 +97,7 @@ def vision_inputs(
       pixel_values: `[N, C*Tp*p*p]`; checked against the grids, padded with zero rows, stored as `pixel_values`.
     """
     grid = _validate_grid(grid_thw, config)
-    side = math.isqrt(config.num_position_embeddings)
-    if side * side != config.num_position_embeddings:
-        raise ValueError(f"vision_config.num_position_embeddings = {config.num_position_embeddings} is not a square")
+    side = math.isqrt(config.num_position_embeddings)  # a square table (VisionConfig checks)
     m = config.spatial_merge_size
     positions, index, weight, segments = [], [], [], []
     frame = 0
