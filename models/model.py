@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sp_jax.models.config import ModelConfig
+from sp_jax.models.config import DepthConfig, ModelConfig
 from sp_jax.models.text import KVCache, TextDecoder
 from sp_jax.models.vision import VisionTower
 from sp_jax.models.vision_layout import vision_inputs
@@ -109,6 +109,42 @@ def depth_tower_from_rgb(params: dict[str, Any], config: ModelConfig) -> dict[st
         return params
     # A copy, not the same arrays: a donated train state may not hold one buffer twice.
     return {**params, "depth_visual": jax.tree.map(jnp.copy, params["visual"])}
+
+
+def spatialpoint_from_qwen3vl(
+    config: ModelConfig, params: dict[str, Any], depth: DepthConfig
+) -> tuple[ModelConfig, dict[str, Any]]:
+    """A plain Qwen3-VL `(config, params)` → a SpatialPoint one with the switches `depth`.
+
+    The dual depth tower is a copy of the RGB tower (`depth_tower_from_rgb`). The embedding rows of `<dpt_start>`,
+    `<dpt_end>`, `<dpt_pad>` (and, untied, their LM-head columns) are set to the mean of the *trained* rows: the ids
+    below the first depth token, i.e. the tokenizer's vocabulary before the depth tokens were added (Qwen pads its
+    table past the vocabulary with untrained rows). A table too small for the depth ids grows to the largest id + 1;
+    its new rows are zero except the depth tokens'.
+    """
+    if config.depth.enabled:
+        raise ValueError(f"config already has depth.input = {config.depth.input!r}; expected a plain Qwen3-VL")
+    if not depth.enabled:
+        raise ValueError("depth: input = 'none' is plain Qwen3-VL; pick spatialbot, depth3ch or xyz")
+    ids = jnp.asarray([depth.start_token_id, depth.end_token_id, depth.pad_token_id])
+    trained = min(depth.start_token_id, depth.end_token_id, depth.pad_token_id, config.text.vocab_size)
+    if trained < 1:
+        raise ValueError(f"depth token ids {ids.tolist()}: no trained rows below them to average")
+    vocab = max(config.text.vocab_size, int(ids.max()) + 1)
+    new_config = config.replace(depth=depth, text={"vocab_size": vocab})
+
+    def set_rows(table: Array, axis: int) -> Array:
+        rows = jnp.moveaxis(jnp.asarray(table), axis, 0)  # [V, H]
+        rows = jnp.concatenate([rows, jnp.zeros((vocab - rows.shape[0], *rows.shape[1:]), rows.dtype)])
+        mean = rows[:trained].astype(jnp.float32).mean(axis=0).astype(rows.dtype)
+        return jnp.moveaxis(rows.at[ids].set(mean), 0, axis)
+
+    lm = params["language_model"]
+    embedding = set_rows(lm["embed_tokens"]["embedding"], 0)
+    out = {**params, "language_model": {**lm, "embed_tokens": {"embedding": embedding}}}
+    if "lm_head" in params:
+        out["lm_head"] = {"kernel": set_rows(params["lm_head"]["kernel"], 1)}
+    return new_config, depth_tower_from_rgb(out, new_config)
 
 
 def init_params(config: ModelConfig, rng: Array) -> dict[str, Any]:

@@ -7,9 +7,13 @@
 
 Inputs are exactly what HF's `Qwen3VLProcessor(..., return_tensors="np")` returns: `input_ids` / `attention_mask`
 [B, T], `pixel_values` [N, 1536] (all images' patches, merge-block-major) and `image_grid_thw` [n, 3];
-`mm_token_type_ids` is accepted and checked. They are validated on the host (grids against pixel rows, image pad
-tokens against the grids), M-RoPE positions come from `input_pipeline.positions.rope_index` and the patch metadata
-from `models.vision_layout.vision_inputs`.
+`mm_token_type_ids` is accepted and checked. A SpatialPoint model (config with `spatialpoint`) also takes
+`depth_pixel_values` [Nd, 1536] and `depth_grid_thw` [nd, 3], the depth images for its `<dpt_pad>` tokens (the names
+of `sp_jax.hf.torch_spatialpoint`). They are validated on the host (grids against pixel rows, pad tokens against the
+grids), M-RoPE positions come from `input_pipeline.positions.rope_index` and the patch metadata from
+`models.vision_layout.vision_inputs`.
+
+    prediction = model.predict(rgb, depth_mm, instruction, intrinsics)   # sp_jax.predict: text, (u, v, Z), XYZ m
 
 Shapes are bucketed so repeated calls reuse compiled programs: the sequence is padded to a bucket (on the right for
 `logits`, where padding is its own attention segment; on the left for `generate`, which needs the prompt's last
@@ -28,9 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from sp_jax import generate as gen
+from sp_jax import predict as predict_lib
 from sp_jax import sharding
 from sp_jax.hf import checkpoint
 from sp_jax.input_pipeline.positions import rope_index, token_types
+from sp_jax.input_pipeline.processor import Processor
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, init_params
 from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
@@ -53,8 +59,11 @@ class Model:
         params: dict[str, Any],
         generation_config: dict[str, Any] | None = None,
         mesh: jax.sharding.Mesh | None = None,
+        folder: str | os.PathLike | None = None,
     ):
         self.config = config
+        self.folder = None if folder is None else Path(folder)  # its tokenizer / processor files serve `predict`
+        self._processor = None
         self.params = params
         self.generation_config = dict(generation_config or checkpoint.generation_config_dict(config))
         self.mesh = mesh
@@ -73,6 +82,8 @@ class Model:
         image_grid_thw: Any,
         mm_token_type_ids: Any,
         pad_side: str,
+        depth_pixel_values: Any = None,
+        depth_grid_thw: Any = None,
     ) -> tuple[dict[str, Any], np.ndarray, int]:
         """→ (batch with bucketed T and patches, rope deltas [B, 1], number of columns added on `pad_side`)."""
         cfg = self.config
@@ -87,30 +98,60 @@ class Model:
         if not np.isin(mask, (0, 1)).all():
             raise ValueError("attention_mask: values must be 0 (padding) or 1")
         types = token_types(ids, cfg)
-        if mm_token_type_ids is not None and not np.array_equal(np.asarray(mm_token_type_ids), types):
-            raise ValueError("mm_token_type_ids disagrees with the image/video pad tokens of input_ids")
+        # HF's processors type `<dpt_pad>` as text (0); sp-jax's own convention types it 3: both are accepted.
+        given = None if mm_token_type_ids is None else np.asarray(mm_token_type_ids)
+        if given is not None and not any(np.array_equal(given, t) for t in (types, np.where(types == 3, 0, types))):
+            raise ValueError("mm_token_type_ids disagrees with the image/video/depth pad tokens of input_ids")
         if (types[mask == 0] != 0).any():
-            raise ValueError("input_ids: image/video pad tokens at padding positions (attention_mask 0)")
+            raise ValueError("input_ids: image/video/depth pad tokens at padding positions (attention_mask 0)")
         if (types == 2).any():
             raise ValueError("input_ids: <|video_pad|> tokens given, but video inputs are not supported")
-        n_pads = int((ids == cfg.image_token_id).sum())
-        grid = None
-        if (pixel_values is None) != (image_grid_thw is None):
-            raise ValueError("pixel_values and image_grid_thw must be given together")
-        if image_grid_thw is not None:
-            grid = np.asarray(image_grid_thw).reshape(-1, 3) if np.size(image_grid_thw) else np.zeros((0, 3), int)
-            pixel_values = np.asarray(pixel_values, np.float32)
-            check_pixel_values(pixel_values, grid, cfg.vision)
-            n_merged = int(merged_token_counts(grid, cfg.vision).sum())
-        else:
-            n_merged = 0
-        if n_pads != n_merged:
-            raise ValueError(
-                f"input_ids has {n_pads} <|image_pad|> tokens (id {cfg.image_token_id}) but image_grid_thw "
-                f"{[] if grid is None else grid.tolist()} gives {n_merged} merged image tokens"
+        if not cfg.depth.enabled and (depth_pixel_values is not None or depth_grid_thw is not None):
+            raise ValueError("depth_pixel_values given, but the model config has depth.input = 'none' (RGB only)")
+        segments = [
+            ("rgb", "pixel_values", "image_grid_thw", "<|image_pad|>", cfg.image_token_id, pixel_values, image_grid_thw)
+        ]
+        if cfg.depth.enabled:
+            segments.append(
+                (
+                    "depth",
+                    "depth_pixel_values",
+                    "depth_grid_thw",
+                    "<dpt_pad>",
+                    cfg.depth.pad_token_id,
+                    depth_pixel_values,
+                    depth_grid_thw,
+                )
             )
+        grids: dict[str, np.ndarray | None] = {}
+        images: dict[str, np.ndarray] = {}
+        for key, pixels_name, grid_name, token, token_id, pixels, grid in segments:
+            if (pixels is None) != (grid is None):
+                raise ValueError(f"{pixels_name} and {grid_name} must be given together")
+            n_merged = 0
+            if grid is not None:
+                grid = np.asarray(grid).reshape(-1, 3) if np.size(grid) else np.zeros((0, 3), int)
+                pixels = np.asarray(pixels, np.float32)
+                check_pixel_values(pixels, grid, cfg.vision)
+                n_merged = int(merged_token_counts(grid, cfg.vision).sum())
+                if len(grid):
+                    images[key] = pixels
+            grids[key] = grid
+            n_pads = int((ids == token_id).sum())
+            if n_pads != n_merged:
+                raise ValueError(
+                    f"input_ids has {n_pads} {token} tokens (id {token_id}) but {grid_name} "
+                    f"{[] if grid is None else grid.tolist()} gives {n_merged} merged "
+                    f"{'image' if key == 'rgb' else 'depth'} tokens"
+                )
         positions, deltas = rope_index(
-            ids, types, image_grid_thw=grid, attention_mask=mask, spatial_merge_size=cfg.vision.spatial_merge_size
+            ids,
+            types,
+            image_grid_thw=grids["rgb"],
+            attention_mask=mask,
+            spatial_merge_size=cfg.vision.spatial_merge_size,
+            depth_grid_thw=grids.get("depth"),
+            depth_positions=cfg.depth.positions,
         )
         b, t = ids.shape
         extra = bucket(t) - t
@@ -120,9 +161,8 @@ class Model:
             "attention_mask": np.pad(mask.astype(np.int32), pad),
             "positions": np.pad(positions, [(0, 0), *pad]),
         }
-        if grid is not None and len(grid):
-            n = int(pixel_values.shape[0])
-            batch["rgb"] = vision_inputs(grid, cfg.vision, pad_patches_to=bucket(n), pixel_values=pixel_values)
+        for key, pixels in images.items():
+            batch[key] = vision_inputs(grids[key], cfg.vision, pad_patches_to=bucket(len(pixels)), pixel_values=pixels)
         return batch, deltas, extra
 
     def _put(self, batch: dict[str, Any]) -> dict[str, Any]:
@@ -139,13 +179,23 @@ class Model:
         pixel_values: Any = None,
         image_grid_thw: Any = None,
         mm_token_type_ids: Any = None,
+        depth_pixel_values: Any = None,
+        depth_grid_thw: Any = None,
     ) -> np.ndarray:
-        """float32 logits [B, T, V], as HF `Qwen3VLForConditionalGeneration(...).logits`.
+        """float32 logits [B, T, V], as HF `Qwen3VLForConditionalGeneration(...).logits` (SpatialPoint: as
+        `torch_spatialpoint.SpatialPointForConditionalGeneration(...).logits`).
 
         Rows at padding positions (attention_mask 0) are returned but mean nothing, as in HF.
         """
         batch, _, extra = self._prepare(
-            input_ids, attention_mask, pixel_values, image_grid_thw, mm_token_type_ids, "right"
+            input_ids,
+            attention_mask,
+            pixel_values,
+            image_grid_thw,
+            mm_token_type_ids,
+            "right",
+            depth_pixel_values,
+            depth_grid_thw,
         )
         out = self._logits_fn(self.params, self._put(batch))
         t = batch["input_ids"].shape[1] - extra
@@ -158,6 +208,8 @@ class Model:
         pixel_values: Any = None,
         image_grid_thw: Any = None,
         mm_token_type_ids: Any = None,
+        depth_pixel_values: Any = None,
+        depth_grid_thw: Any = None,
         max_new_tokens: int = 32,
         do_sample: bool = False,
         temperature: float = 1.0,
@@ -184,7 +236,9 @@ class Model:
         eos_ids = tuple(int(e) for e in (eos if isinstance(eos, list | tuple) else [eos]))
         pad = self.generation_config.get("pad_token_id", eos_ids[0]) if pad_token_id is None else pad_token_id
         sampling = gen.SamplingConfig(do_sample, temperature, top_k, top_p)
-        batch, deltas, extra = self._prepare(ids, mask, pixel_values, image_grid_thw, mm_token_type_ids, "left")
+        batch, deltas, extra = self._prepare(
+            ids, mask, pixel_values, image_grid_thw, mm_token_type_ids, "left", depth_pixel_values, depth_grid_thw
+        )
         tokens, length = gen.generate_jit(
             self.params,
             self._put(batch),
@@ -198,6 +252,30 @@ class Model:
         )
         new = np.asarray(tokens)[:, : int(length)]
         return np.concatenate([ids.astype(new.dtype), new], axis=1)
+
+    @property
+    def processor(self) -> Processor:
+        """The host preprocessing for this model: the folder's tokenizer and `preprocessor_config.json` when it has
+        them, else the packaged Qwen3-VL ones."""
+        if self._processor is None:
+            self._processor = (
+                Processor(self.config) if self.folder is None else predict_lib.load_processor(self.folder, self.config)
+            )
+        return self._processor
+
+    def predict(
+        self,
+        rgb: np.ndarray,
+        depth_mm: np.ndarray | None,
+        instruction: str,
+        intrinsics: Any,
+        processor: Processor | None = None,
+        **kwargs: Any,
+    ) -> predict_lib.Prediction:
+        """One RGB-D frame + instruction → `sp_jax.predict.Prediction` (answer text, (u, v, Z) points, XYZ metres);
+        `kwargs` as `sp_jax.predict.predict` (`depth_scale_mm`, `max_new_tokens`, `do_sample`, `seed`)."""
+        processor = self.processor if processor is None else processor
+        return predict_lib.predict(self, rgb, depth_mm, instruction, intrinsics, processor=processor, **kwargs)
 
     def save_pretrained(self, path: str | os.PathLike, **kwargs: Any) -> Path:
         """An HF folder (see `checkpoint.save_hf_folder` for `max_shard_bytes`, `dtype`, `write_extra`)."""
@@ -227,4 +305,4 @@ def from_pretrained(
         config, params = checkpoint.load_hf_folder(folder, shardings, dtype)
     gen_file = folder / "generation_config.json"
     generation_config = json.loads(gen_file.read_text()) if gen_file.exists() else None
-    return Model(config, params, generation_config, mesh)
+    return Model(config, params, generation_config, mesh, folder)

@@ -8,6 +8,11 @@ Every other file of the input folder (tokenizer, chat template, processor config
 to the output unchanged, so a round trip HF → sp-jax → HF gives back the same folder. `--add-tokenizer` writes the
 packaged Qwen3-VL tokenizer and processor files when the input has none. Tensors are converted one at a time; the
 output folder appears only once complete.
+
+SpatialPoint from a plain Qwen3-VL: `--depth spatialbot|depth3ch|xyz` (with `--depth-tower`, `--depth-markers`,
+`--depth-positions`, `--no-depth-deepstack`) writes a SpatialPoint model whose depth tower is a copy of the RGB tower
+and whose `<dpt_start>`/`<dpt_end>`/`<dpt_pad>` embedding (and untied head) rows are the mean of the trained rows
+(`models.model.spatialpoint_from_qwen3vl`; the vocabulary grows if it cannot hold the depth ids).
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ import jax
 import jax.numpy as jnp
 
 from sp_jax.hf import checkpoint
+from sp_jax.models.config import DepthConfig
+from sp_jax.models.model import spatialpoint_from_qwen3vl
 
 # Files each format writes itself; everything else in the input folder is carried over.
 _OWN = re.compile(r"^(config\.json|params|model\.safetensors\.index\.json|.*\.safetensors)$")
@@ -45,7 +52,26 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"), help="dtype of the written tensors")
     p.add_argument("--max-shard-size", type=_size, default="5GB", help="hf output: largest safetensors shard")
     p.add_argument("--add-tokenizer", action="store_true", help="write the packaged Qwen3-VL tokenizer/processor files")
+    p.add_argument("--depth", choices=("spatialbot", "depth3ch", "xyz"), help="make SpatialPoint from a plain Qwen3-VL")
+    p.add_argument("--depth-tower", choices=("dual", "shared"), default="dual", help="with --depth")
+    p.add_argument("--depth-markers", choices=("special", "vision"), default="special", help="with --depth")
+    p.add_argument("--depth-positions", choices=("sequential", "aligned"), default="sequential", help="with --depth")
+    p.add_argument("--no-depth-deepstack", action="store_true", help="with --depth: no DeepStack from the depth tower")
     return p
+
+
+def _depth_config(args: argparse.Namespace, parser: argparse.ArgumentParser) -> DepthConfig | None:
+    switches = dict(
+        tower=args.depth_tower,
+        markers=args.depth_markers,
+        positions=args.depth_positions,
+        deepstack=not args.no_depth_deepstack,
+    )
+    if args.depth is None:
+        if switches != dict(tower="dual", markers="special", positions="sequential", deepstack=True):
+            parser.error("--depth-tower/--depth-markers/--depth-positions/--no-depth-deepstack need --depth")
+        return None
+    return DepthConfig(input=args.depth, **switches)
 
 
 def _side_files(folder: Path, exclude: tuple[str, ...] = ()) -> list[Path]:
@@ -61,8 +87,10 @@ def convert(
     dtype: str = "float32",
     max_shard_bytes: int = 5 * 2**30,
     add_tokenizer: bool = False,
+    depth: DepthConfig | None = None,
 ) -> Path:
-    """Convert `in_dir` (either format) into `out_dir` in format `to` ('hf' or 'sp-jax')."""
+    """Convert `in_dir` (either format) into `out_dir` in format `to` ('hf' or 'sp-jax'); with `depth`, a plain
+    Qwen3-VL input becomes SpatialPoint with those switches."""
     if not in_dir.is_dir():
         raise FileNotFoundError(f"{in_dir}: not a folder")
     if out_dir.exists() and in_dir.resolve() == out_dir.resolve():
@@ -73,6 +101,8 @@ def convert(
         params = jax.tree.map(lambda x: x.astype(target), params)
     else:
         config, params = checkpoint.load_hf_folder(in_dir, dtype=target)
+    if depth is not None:
+        config, params = spatialpoint_from_qwen3vl(config, params, depth)
     # The HF writer renders generation_config.json itself (from the input's, when there is one).
     gen_file = in_dir / "generation_config.json"
     side = _side_files(in_dir, exclude=("generation_config.json",) if to == "hf" else ())
@@ -94,9 +124,11 @@ def convert(
 
 
 def main(argv: list[str]) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    depth = _depth_config(args, parser)
     try:
-        out = convert(args.in_dir, args.out_dir, args.to, args.dtype, args.max_shard_size, args.add_tokenizer)
+        out = convert(args.in_dir, args.out_dir, args.to, args.dtype, args.max_shard_size, args.add_tokenizer, depth)
     except (OSError, ValueError) as e:
         print(f"sp-jax convert: {e}", file=sys.stderr)
         return 1
