@@ -249,14 +249,12 @@ def main(argv: list[str] | None = None) -> int:
         intrinsics = depth_lib.check_intrinsics(args.intrinsics, "intrinsics")
         from sp_jax import hf  # imports jax: only once the inputs are known to be good
 
-        model = hf.from_pretrained(args.model)
-        prediction = predict(
-            model,
+        model = hf.from_pretrained(args.model)  # its folder's tokenizer and preprocessor config serve `predict`
+        prediction = model.predict(
             rgb,
             depth_mm,
             args.instruction,
             intrinsics,
-            processor=load_processor(args.model, model.config),
             max_new_tokens=args.max_new_tokens,
             do_sample=args.sample,
             seed=args.seed,

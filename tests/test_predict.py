@@ -60,8 +60,9 @@ def tum() -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def model_dir(tmp_path_factory) -> Path:
-    """A tiny random RGB-only Qwen3-VL exported as an HF folder with tokenizer + preprocessor files."""
-    config = real_token_config()
+    """A tiny random SpatialPoint (SpatialBot depth, dual tower) exported as an HF folder with tokenizer and
+    preprocessor files."""
+    config = real_token_config("spatialbot")
     params = random_params(config)
     folder = tmp_path_factory.mktemp("tiny") / "model"
 
@@ -229,6 +230,23 @@ def test_cli_end_to_end_on_a_real_frame(model_dir, tmp_path, capsys):
     # A random model answers garbage; whichever way the answer parsed, the report says it.
     assert ("no parsable point in the answer" in printed) == (record["points"] == [])
     assert Image.open(out_png).size == (640, 480)
+
+
+@needs_rgbd
+def test_model_predict_on_a_real_frame(model_dir, tum):
+    """`hf.from_pretrained(dir).predict(...)`: the same pipeline from Python (uint16 mm or scaled units alike)."""
+    from sp_jax import hf
+
+    rgb, raw = tum
+    model = hf.from_pretrained(model_dir)
+    assert model.config.depth.input == "spatialbot" and "depth_visual" in model.params
+    depth_mm = predict_lib._depth_to_mm(raw, TUM_SCALE, "depth_mm")
+    greedy = model.predict(rgb, depth_mm, "Point to the globe.", TUM_K, max_new_tokens=6)
+    again = model.predict(rgb, raw, "Point to the globe.", TUM_K, depth_scale_mm=TUM_SCALE, max_new_tokens=6)
+    assert greedy.text == again.text and greedy.image_size == (640, 480)
+    assert model.processor.config.max_pixels == SMALL.max_pixels  # the folder's preprocessor config was used
+    with pytest.raises(ValueError, match="depth_mm: required by this model"):
+        model.predict(rgb, None, "Point to the globe.", TUM_K)
 
 
 @needs_rgbd
