@@ -27,13 +27,12 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from sp_jax import depth as depth_lib
+from sp_jax import generate as generate_lib
+from sp_jax import hf
 from sp_jax import points as points_lib
 from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
 
-# The paper's decoding (nucleus p = 0.9, top-k 50, temperature 0.1), used with `do_sample=True`; mirrored from
-# `sp_jax.generate.PAPER_SAMPLING` so this module imports without jax until a model is loaded.
-PAPER_SAMPLING = {"temperature": 0.1, "top_k": 50, "top_p": 0.9}
 DEFAULT_MAX_NEW_TOKENS = 128
 
 
@@ -104,7 +103,8 @@ def predict(
     """Answer `instruction` on the frame `rgb` uint8 [H, W, 3] + `depth_mm` [H, W] (uint16 mm, or integer sensor
     units with `depth_scale_mm` mm per unit) seen by a camera with `intrinsics` (fx, fy, cx, cy) in pixels.
 
-    Greedy by default; `do_sample=True` uses the paper's sampling (`PAPER_SAMPLING`, seeded by `seed`). An RGB-only
+    Greedy by default; `do_sample=True` uses the paper's sampling (`sp_jax.generate.PAPER_SAMPLING`, seeded by
+    `seed`). An RGB-only
     model (depth.input = "none") is given the RGB image only; the depth map is then optional (validated if given).
     `processor` defaults to `Processor(model.config)` (the packaged tokenizer and Qwen3-VL-4B preprocessing).
     Raises ValueError naming the argument for bad input; never for an answer without points.
@@ -136,7 +136,8 @@ def predict(
             "depth_pixel_values": example["depth"]["pixel_values"],
             "depth_grid_thw": example["depth"]["grid_thw"],
         }
-    sampling = PAPER_SAMPLING if do_sample else {}
+    paper = generate_lib.PAPER_SAMPLING
+    sampling = dict(temperature=paper.temperature, top_k=paper.top_k, top_p=paper.top_p) if do_sample else {}
     ids = model.generate(**inputs, max_new_tokens=max_new_tokens, do_sample=do_sample, seed=seed, **sampling)
     new = np.asarray(ids)[0, inputs["input_ids"].shape[1] :]
     text = processor.tokenizer.decode(new.tolist(), skip_special_tokens=True).strip()
@@ -247,8 +248,6 @@ def main(argv: list[str] | None = None) -> int:
         rgb = load_rgb(args.image)
         depth_mm = None if args.depth is None else _depth_to_mm(load_depth(args.depth), args.depth_scale, "depth_mm")
         intrinsics = depth_lib.check_intrinsics(args.intrinsics, "intrinsics")
-        from sp_jax import hf  # imports jax: only once the inputs are known to be good
-
         model = hf.from_pretrained(args.model)  # its folder's tokenizer and preprocessor config serve `predict`
         prediction = model.predict(
             rgb,
