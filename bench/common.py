@@ -90,6 +90,38 @@ def timeit(fn: Callable[[], Any], warmup: int, repeats: int) -> dict[str, Any]:
     return {"median_s": statistics.median(times), "runs_s": [round(t, 4) for t in times]}
 
 
+def timeit_interleaved(fns: dict[str, Callable[[], Any]], warmup: int, repeats: int) -> dict[str, dict[str, Any]]:
+    """`timeit` for several functions, their timed runs interleaved (a, b, a, b, ...) so that a load change on a
+    shared machine hits all of them alike; each gets `warmup` untimed calls first."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: {"median_s": statistics.median(t), "runs_s": [round(x, 4) for x in t]} for name, t in times.items()}
+
+
+def paired_ratio(slow: dict[str, Any], fast: dict[str, Any]) -> float:
+    """Median over the interleaved runs of `slow_i / fast_i` (robust to load drift between pairs)."""
+    return statistics.median(a / b for a, b in zip(slow["runs_s"], fast["runs_s"], strict=True))
+
+
+def matmul_fn(n: int = 2048) -> tuple[Callable[[], Any], float]:
+    """A blocking call of a jitted f32 `[n, n] @ [n, n]` (compiled here) and its FLOPs."""
+    import jax  # noqa: PLC0415
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
+    f = jax.jit(lambda x, y: x @ y)
+    f(a, b).block_until_ready()
+    return (lambda: f(a, b).block_until_ready()), 2.0 * n**3
+
+
 def matmul_peak(n: int = 2048, repeats: int = 7) -> dict[str, Any]:
     """Achieved FLOP/s of a jitted f32 `[n, n] @ [n, n]` on the default JAX device: best and median of `repeats`
     (after 2 warm-ups). The best is the machine's attainable matmul peak (what `fraction_of_peak` divides by)."""

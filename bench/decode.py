@@ -65,9 +65,6 @@ def main(argv: list[str] | None = None) -> None:
         def sp_generate():
             out["sp"] = model.generate(**np_inputs, max_new_tokens=NEW_TOKENS, eos_token_id=-1, pad_token_id=0)
 
-        common.log(f"batch {b}: sp-jax ...")
-        sp_t = common.timeit(sp_generate, warmup=args.warmup, repeats=repeats)
-
         # The compiled loop alone, on a device-resident batch prepared once.
         batch, deltas, _ = model._prepare(
             *(np_inputs[k] for k in keys[:2]),
@@ -93,8 +90,6 @@ def main(argv: list[str] | None = None) -> None:
             jax.block_until_ready(toks)
             assert int(n) == NEW_TOKENS
 
-        jit_t = common.timeit(sp_jit, warmup=args.warmup, repeats=repeats)
-
         t_inputs = common.torch_inputs(hf_batch, keys)
 
         def hf_generate():
@@ -107,10 +102,11 @@ def main(argv: list[str] | None = None) -> None:
                     pad_token_id=0,
                 )
 
-        common.log(f"batch {b}: HF ...")
-        hf_t = common.timeit(hf_generate, warmup=args.warmup, repeats=repeats)
-        t = hf_batch["input_ids"].shape[1]
-        sp_new, hf_new = out["sp"][:, t:], out["hf"][:, t:].numpy()
+        common.log(f"batch {b}: sp-jax, sp-jax jit and HF, interleaved ...")
+        t = common.timeit_interleaved({"sp": sp_generate, "jit": sp_jit, "hf": hf_generate}, args.warmup, repeats)
+        sp_t, jit_t, hf_t = t["sp"], t["jit"], t["hf"]
+        n_prompt = hf_batch["input_ids"].shape[1]
+        sp_new, hf_new = out["sp"][:, n_prompt:], out["hf"][:, n_prompt:].numpy()
         assert sp_new.shape == (b, NEW_TOKENS) and hf_new.shape == (b, NEW_TOKENS), (sp_new.shape, hf_new.shape)
         n_tok = b * NEW_TOKENS
         return {
@@ -122,7 +118,8 @@ def main(argv: list[str] | None = None) -> None:
             "sp_jax_generate_s": sp_t,
             "sp_jax_jit_generate_s": jit_t,
             "hf_generate_s": hf_t,
-            "prompt_tokens": t,
+            "ratio_paired_median": common.paired_ratio(hf_t, sp_t),
+            "prompt_tokens": n_prompt,
             "new_tokens": NEW_TOKENS,
             "greedy_tokens_equal_fraction": float(np.mean(sp_new == hf_new)),
         }

@@ -12,7 +12,9 @@ runs with `torch.set_num_threads(2)`; XLA:CPU with its defaults (one device, its
 FLOPs (qwen3vl_spec §7.4, multiply-add = 2, training = 3x forward) count what each side computes: sp-jax applies the
 151936-wide LM head only at the `max_answer_tokens` gathered positions, HF at every position. `achieved_flops_per_s`
 is sp-jax's counted FLOPs per step over its median step time; `matmul_peak_flops_per_s` is the best rate of a large
-jitted f32 matmul in the same process; `fraction_of_peak` is their ratio.
+jitted f32 matmul in the same process (sampled between the timed steps and once more at the end); `fraction_of_peak`
+is their ratio. The sp-jax and HF steps are timed interleaved (one each, repeated) so that load changes on a shared
+machine hit both alike.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -122,12 +125,10 @@ def main(argv: list[str] | None = None) -> None:
     common.log("sp-jax: compiling + first step ...")
     sp_step()
     sp_first_loss = float(holder["metrics"]["loss"])
-    sp_t = common.timeit(sp_step, warmup=max(warmup - 1, 0), repeats=repeats)
     if args.profile_dir:
         with jax.profiler.trace(args.profile_dir):
             sp_step()
             sp_step()
-    holder.clear()  # frees the sp-jax state before the HF run
 
     # --- HF transformers + torch AdamW ------------------------------------------------------------------------------
     hf_t, hf_first_loss = None, None
@@ -147,11 +148,30 @@ def main(argv: list[str] | None = None) -> None:
             torch_opt.zero_grad(set_to_none=True)
             losses.append(float(out.loss.detach()))
 
-        common.log("HF: warm-up + timed steps ...")
-        hf_t = common.timeit(hf_step, warmup=warmup, repeats=repeats)
+        common.log("HF: first step ...")
+        hf_step()
         hf_first_loss = losses[0]
+        common.log("sp-jax and HF: warm-up + timed steps, interleaved ...")
+        mm, mm_flops = common.matmul_fn(matmul_n)
+
+        def matmuls():  # the peak, sampled between the steps (best of 3 per slot) so it sees the same load
+            for _ in range(3):
+                t0 = time.perf_counter()
+                mm()
+                mm_best.append(time.perf_counter() - t0)
+
+        mm_best: list[float] = []
+        fns = {"sp": sp_step, "hf": hf_step, "matmul": matmuls}
+        t = common.timeit_interleaved(fns, warmup=max(warmup - 1, 0), repeats=repeats)
+        sp_t, hf_t = t["sp"], t["hf"]
+        interleaved_peak = mm_flops / min(mm_best)
+    else:
+        sp_t = common.timeit(sp_step, warmup=max(warmup - 1, 0), repeats=repeats)
 
     peak = common.matmul_peak(matmul_n)
+    if hf_t:  # the best of the standalone measurement and the samples taken between the steps
+        peak["interleaved_best_flops_per_s"] = interleaved_peak
+        peak["best_flops_per_s"] = max(peak["best_flops_per_s"], interleaved_peak)
     load_after = common.loadavg()
 
     sp_flops = flops_per_sample(config, seq_len, k, patches)
@@ -167,6 +187,7 @@ def main(argv: list[str] | None = None) -> None:
         "achieved_flops_per_s": achieved,
         "matmul_peak_flops_per_s": peak["best_flops_per_s"],
         "fraction_of_peak": achieved / peak["best_flops_per_s"],
+        "ratio_paired_median": common.paired_ratio(hf_t, sp_t) if hf_t else None,
         "sp_jax_step_s": sp_t,
         "hf_step_s": hf_t,
         "hf_achieved_flops_per_s": hf_flops["train"] * batch / hf_t["median_s"] if hf_t else None,
