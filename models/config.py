@@ -255,5 +255,8 @@ class ModelConfig:
             "vision_end_token_id": self.vision_end_token_id,
         }
         if self.depth.enabled:
+            # Stock transformers must not load a SpatialPoint folder as a plain Qwen3-VL (it would drop the depth
+            # tower silently); `sp_jax.hf.torch_spatialpoint` provides this architecture.
+            d["architectures"] = ["SpatialPointForConditionalGeneration"]
             d["spatialpoint"] = dataclasses.asdict(self.depth)
         return d

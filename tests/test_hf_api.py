@@ -117,13 +117,18 @@ def test_bad_inputs_are_refused(setup, batch2):
         ours.generate(**right_padded, max_new_tokens=2)
 
 
-def test_save_pretrained_loads_in_transformers(setup, tmp_path):
+def test_save_pretrained_loads_in_transformers(setup, batch2, tmp_path):
+    """An RGB-only export is a stock Qwen3-VL folder: same weights, and stock transformers' logits equal ours."""
     _, model, _, ours = setup
     out = ours.save_pretrained(tmp_path / "export")
-    reloaded = transformers.Qwen3VLForConditionalGeneration.from_pretrained(out, dtype=torch.float32)
+    reloaded = transformers.Qwen3VLForConditionalGeneration.from_pretrained(out, dtype=torch.float32).eval()
     want = model.state_dict()
     for name, tensor in reloaded.state_dict().items():
         torch.testing.assert_close(tensor, want[name], rtol=0, atol=0, msg=name)
+    with torch.no_grad():
+        stock = reloaded(**_torch(batch2)).logits.numpy()
+    real = batch2["attention_mask"].astype(bool)
+    np.testing.assert_allclose(ours.logits(**batch2)[real], stock[real], rtol=0, atol=1e-4)
     assert hf.from_pretrained(out).generation_config == ours.generation_config
 
 

@@ -172,12 +172,6 @@ def test_check_batch_rejects_mismatched_image_pads():
         check_batch({**batch, "positions": batch["positions"][:2]}, CONFIG)
 
 
-def test_depth_tower_not_yet_available_is_refused():
-    config = CONFIG.replace(depth={"input": "spatialbot"})
-    with pytest.raises(NotImplementedError, match="depth.input = 'spatialbot'"):
-        jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
-
-
 @pytest.mark.parametrize("tied", [True, False])
 def test_tiny_tree_matches_the_hf_model(tied):
     """Same leaves, shapes and sizes as the HF model: the converter covers every tensor, nothing is left over."""
