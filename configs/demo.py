@@ -33,6 +33,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.data.update(seq_len=160, max_answer_tokens=48, image_size=128)
     c.optim.update(lr=1e-3, warmup_frac=0.05, clip_norm=1.0, weight_decay=0.0)
     c.stage1.update(num_steps=-1, epochs=2.0)
-    c.stage2.update(num_steps=-1, epochs=6.0)
+    c.stage2.update(num_steps=-1, epochs=4.0)
     c.train.update(batch_size=8, grad_accum=1, log_every=5, ckpt_every=100, keep=2, eval_every=0)
     return common.apply_variants(c, arg)

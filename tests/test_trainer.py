@@ -1,5 +1,5 @@
 """The trainer end to end on the grain pipeline: metrics files, resume, NaN and cross-stage errors, SIGKILL resume,
-and the mini config overfitting (the real model; RGB-only until the depth tower lands in models/model.py)."""
+the mini config overfitting and both stages on the real SpatialPoint model."""
 
 import json
 import os
@@ -198,3 +198,34 @@ def test_mini_config_overfits_a_small_synthetic_set(data_path, tmp_path):
     first, last = result.history[0], result.history[-1]
     assert last["loss"] < 0.3 * first["loss"], (first["loss"], last["loss"])
     assert last["token_accuracy"] > 0.8
+
+
+@pytest.mark.slow
+def test_two_stages_on_the_real_spatialpoint_model(data_path, tmp_path):
+    from sp_jax.models import model as model_lib
+
+    c1 = mini.get_config()  # SpatialPoint: dual depth tower, spatialbot depth
+    c1.data.path = data_path
+    c1.stage1.num_steps = 2
+    init = nn.unbox(model_lib.init_params(common.model_config_from(c1), jax.random.key(c1.train.seed)))
+    s1 = trainer.train(c1, tmp_path / "stage1")
+    after1 = jax.tree.map(np.asarray, s1.state.params)
+    assert not np.array_equal(
+        init["depth_visual"]["patch_embed"]["kernel"], after1["depth_visual"]["patch_embed"]["kernel"]
+    )
+    for path, a in jax.tree_util.tree_flatten_with_path(after1)[0]:
+        name = "/".join(k.key for k in path)
+        if not name.startswith("depth_visual/"):
+            ref = init
+            for k in path:
+                ref = ref[k.key]
+            assert np.array_equal(np.asarray(ref), a), name
+
+    c2 = mini.get_config()
+    c2.data.path = data_path
+    c2.train.update({"stage": 2, "init_from": str(tmp_path / "stage1")})
+    c2.stage2.num_steps = 1
+    s2 = trainer.train(c2, tmp_path / "stage2")
+    assert int(s2.state.step) == 1 and s2.history[0]["lr/all"] > 0
+    moved = jax.tree.map(lambda a, b: not np.array_equal(a, np.asarray(b)), after1, s2.state.params)
+    assert all(jax.tree.leaves(moved))

@@ -55,7 +55,7 @@ def train_flops_per_step(
     return 3.0 * batch_size * (lm + head + vision)
 
 
-def measure_matmul_flops(n: int = 1024, repeats: int = 5) -> float:
+def measure_matmul_flops(n: int = 1024, repeats: int = 20) -> float:
     """Achieved FLOP/s of a jitted fp32 `n x n` matmul on the default device (best of `repeats`)."""
     x = jnp.ones((n, n), jnp.float32)
     f = jax.jit(lambda a: a @ a)
