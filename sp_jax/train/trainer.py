@@ -95,6 +95,31 @@ def build_data(config: ml_collections.ConfigDict, model_cfg: Any, micro_batch: i
     return Data(iterator=it, num_records=n)
 
 
+def bench_hook(config: ml_collections.ConfigDict, model_cfg: Any, workdir: Path) -> Hook:
+    """Generation on `train.eval_bench` with the current parameters (paper sampling), scored by `sp_jax.eval`;
+    predictions and reports go to `workdir/eval/step_N/`, the numeric metrics to metrics.jsonl as `eval/...`."""
+    from sp_jax import tokenizer  # noqa: PLC0415  (the eval stack is only needed when evaluating)
+    from sp_jax.eval import run as eval_run  # noqa: PLC0415
+    from sp_jax.generate import PAPER_SAMPLING  # noqa: PLC0415
+    from sp_jax.hf.api import Model as HFModel  # noqa: PLC0415
+
+    tok = tokenizer.load_tokenizer()
+
+    def flatten(prefix: str, tree: Any) -> dict[str, float]:
+        if isinstance(tree, dict):
+            return {k: v for key, sub in tree.items() for k, v in flatten(f"{prefix}/{key}", sub).items()}
+        return {prefix: float(tree)} if isinstance(tree, int | float) and not isinstance(tree, bool) else {}
+
+    def hook(step: int, state: TrainState) -> dict[str, float]:
+        generate = eval_run.generate_fn_for(
+            HFModel(model_cfg, state.params), tok, PAPER_SAMPLING, config.data.max_answer_tokens, config.train.seed
+        )
+        scores = eval_run.run(config.train.eval_bench, generate, workdir / "eval" / f"step_{step}")
+        return flatten("eval", scores.metrics)
+
+    return hook
+
+
 def stage_steps(config: ml_collections.ConfigDict, num_records: int) -> int:
     s = config[f"stage{config.train.stage}"]
     if s.num_steps > 0:
@@ -175,6 +200,8 @@ def train(
     model_cfg = model_config_from(config)
     model = model or build_model(model_cfg)
     data = data or build_data(config, model_cfg, micro // jax.process_count())
+    if tc.eval_every and tc.eval_bench:
+        hooks = (*hooks, bench_hook(config, model_cfg, workdir))
     total = stage_steps(config, data.num_records)
     mesh = sharding.make_mesh(**config.mesh)
     lead = jax.process_index() == 0
