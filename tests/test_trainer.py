@@ -207,7 +207,10 @@ def test_two_stages_on_the_real_spatialpoint_model(data_path, tmp_path):
     c1 = mini.get_config()  # SpatialPoint: dual depth tower, spatialbot depth
     c1.data.path = data_path
     c1.stage1.num_steps = 2
-    init = nn.unbox(model_lib.init_params(common.model_config_from(c1), jax.random.key(c1.train.seed)))
+    # jitted like the trainer's init (eager and jitted random init may differ in the last bit)
+    init = jax.jit(
+        lambda: nn.unbox(model_lib.init_params(common.model_config_from(c1), jax.random.key(c1.train.seed)))
+    )()
     s1 = trainer.train(c1, tmp_path / "stage1")
     after1 = jax.tree.map(np.asarray, s1.state.params)
     assert not np.array_equal(
