@@ -110,11 +110,21 @@ def train_variant(config: ml_collections.ConfigDict, vdir: Path) -> tuple[Any, i
     init_from = None
     if model_config_from(config).depth.enabled:
         print(f"== {vdir.name}: stage 1 (depth tower only)", flush=True)
-        train(stage_config(config, 1, None), vdir / "stage1")
+        _check_preempted(train(stage_config(config, 1, None), vdir / "stage1"))
         init_from = vdir / "stage1"
     print(f"== {vdir.name}: stage 2 (everything)", flush=True)
-    result = train(stage_config(config, 2, init_from), vdir / "stage2")
+    result = _check_preempted(train(stage_config(config, 2, init_from), vdir / "stage2"))
     return result.state.params, int(result.state.step)
+
+
+class Preempted(Exception):
+    """SIGTERM during a stage: the trainer saved and returned; the demo stops too (the same command resumes)."""
+
+
+def _check_preempted(result: Any) -> Any:
+    if result.preempted:
+        raise Preempted(f"stopped by SIGTERM at step {int(result.state.step)} (saved); re-run the command to resume")
+    return result
 
 
 def evaluate_variant(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, bench: Path, args) -> None:
@@ -391,7 +401,11 @@ def main(argv: list[str]) -> int:
     timings["data"], t = time.perf_counter() - t, time.perf_counter()
     for name, c in configs.items():
         c.data.path = str(data_dir)
-        params, step = train_variant(c, workdir / name)
+        try:
+            params, step = train_variant(c, workdir / name)
+        except Preempted as e:
+            print(f"sp-jax demo: {e}", file=sys.stderr)
+            return 143  # 128 + SIGTERM, as if the signal had ended the process
         timings[f"{name} train"], t = time.perf_counter() - t, time.perf_counter()
         evaluate_variant(c, params, step, workdir / name, bench, args)
         timings[f"{name} eval"], t = time.perf_counter() - t, time.perf_counter()
