@@ -232,3 +232,51 @@ def test_two_stages_on_the_real_spatialpoint_model(data_path, tmp_path):
     assert int(s2.state.step) == 1 and s2.history[0]["lr/all"] > 0
     moved = jax.tree.map(lambda a, b: not np.array_equal(a, np.asarray(b)), after1, s2.state.params)
     assert all(jax.tree.leaves(moved))
+
+
+def _stage1_init(hf_dir, mesh_shape):
+    """The trainer's initial parameters for stage 1 of a SpatialPoint config over `hf_dir`, on `mesh_shape`."""
+    from sp_jax import sharding
+
+    c = common.base_config()
+    c.model.hf_dir = c.model.init = str(hf_dir)
+    # The tiny model's vocabulary (512) holds its own depth token ids; the Qwen ids would grow it.
+    c.model.depth.update(start_token_id=506, end_token_id=507, pad_token_id=508)
+    c.mesh.update(mesh_shape)
+    model_cfg = common.model_config_from(c)
+    model = trainer.build_model(model_cfg)
+    mesh = sharding.make_mesh(**c.mesh)
+    boxed = jax.eval_shape(model.init, jax.random.key(0))
+    param_sh = sharding.param_shardings(boxed, mesh)
+    return model_cfg, trainer.initial_params(c, model, param_sh, sharding.unbox(boxed)), param_sh
+
+
+def test_stage1_starts_from_a_hf_qwen3vl_checkpoint(tmp_path):
+    import hf_reference
+
+    from sp_jax.hf import checkpoint as hf_checkpoint
+
+    hf = hf_reference.tiny_hf_model(hf_reference.tiny_config())
+    hf.save_pretrained(tmp_path / "hf")
+    model_cfg, params, param_sh = _stage1_init(tmp_path / "hf", {"data": 2, "fsdp": 2, "tensor": 2})
+    assert model_cfg.depth.enabled and model_cfg.depth.tower == "dual"
+    for leaf, want in zip(jax.tree.leaves(params), jax.tree.leaves(param_sh), strict=True):
+        assert leaf.sharding == want, (leaf.sharding, want)  # loaded straight into the target shardings
+    _, plain = hf_checkpoint.load_hf_folder(tmp_path / "hf")  # the checkpoint as it is, unsharded
+    got = jax.tree.map(np.asarray, params)
+    depth = got.pop("depth_visual")
+    jax.tree.map(np.testing.assert_array_equal, depth, got["visual"])  # the depth tower starts as the RGB tower
+    emb = got["language_model"]["embed_tokens"].pop("embedding")
+    want_emb = np.asarray(plain["language_model"]["embed_tokens"].pop("embedding"))
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b)), got, plain)
+    # Independently of the loader: the embedding is the torch model's, except <dpt_*> = the mean of rows 0..505.
+    torch_emb = hf.model.language_model.embed_tokens.weight.detach().numpy()
+    np.testing.assert_array_equal(want_emb, torch_emb)
+    np.testing.assert_array_equal(emb[:506], torch_emb[:506])
+    np.testing.assert_array_equal(emb[509:], torch_emb[509:])
+    np.testing.assert_allclose(emb[506:509], np.broadcast_to(torch_emb[:506].mean(0), (3, 64)), rtol=1e-6, atol=1e-7)
+
+    # An sp-jax folder of those parameters starts the same model with the same parameters, on another mesh.
+    hf_checkpoint.save_sp_jax_folder(model_cfg, params, tmp_path / "sp")
+    _, again, _ = _stage1_init(tmp_path / "sp", {"data": 1, "fsdp": 4, "tensor": 2})
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), params, again)

@@ -221,7 +221,7 @@ def train(
     if saved_step is not None:
         state = ckpt.restore(target, data_source_iter, saved_step)
     else:
-        params = _initial_params(config, model, param_sh, target.params)
+        params = initial_params(config, model, param_sh, target.params)
         state = jax.jit(lambda p: init_state(p, opt), out_shardings=state_sh, donate_argnums=0)(params)
 
     stacked_sh = None
@@ -316,8 +316,9 @@ def train(
     return TrainResult(state=state, history=history, preempted=preempted)
 
 
-def _initial_params(config: ml_collections.ConfigDict, model: Model, param_sh: Any, target_params: Any) -> Any:
-    """Fresh parameters, placed straight into their shardings: stage-1 weights for stage 2, else random init."""
+def initial_params(config: ml_collections.ConfigDict, model: Model, param_sh: Any, target_params: Any) -> Any:
+    """Fresh parameters, placed straight into their shardings: stage-1 weights for stage 2, a pretrained folder
+    (`model.init`), else random init."""
     tc = config.train
     if tc.stage == 2 and tc.init_from:
         return checkpoint.restore_params(Path(tc.init_from) / "checkpoints", target_params)
@@ -325,10 +326,41 @@ def _initial_params(config: ml_collections.ConfigDict, model: Model, param_sh: A
         # An RGB-only model has no stage 1; a SpatialPoint model's stage 2 must not silently start untrained.
         raise ValueError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
     if config.model.init:
-        from sp_jax.hf.checkpoint import load_hf_folder  # noqa: PLC0415
-
-        _, params = load_hf_folder(config.model.init, shardings=param_sh)
-        checkpoint.check_param_shapes(params, target_params, config.model.init)
-        return params
+        return pretrained_params(config.model.init, model_config_from(config), param_sh, target_params)
     init = jax.jit(lambda rng: sharding.unbox(model.init(rng)), out_shardings=param_sh)
     return init(jax.random.key(tc.seed))
+
+
+def pretrained_params(path: str | Path, model_cfg: Any, param_sh: Any, target_params: Any) -> Any:
+    """Parameters of an HF or sp-jax folder for the model `model_cfg`, each leaf loaded into its target sharding.
+
+    A plain Qwen3-VL source for a SpatialPoint model is converted the way the paper initialises SpatialPoint
+    (`models.model.spatialpoint_from_qwen3vl`: the depth tower a copy of the RGB tower, the `<dpt_*>` embedding rows
+    the mean of the trained rows). Shapes that do not match the config are an error naming the parameters.
+    """
+    from sp_jax.hf import checkpoint as hf_checkpoint  # noqa: PLC0415  (HF interop only when importing weights)
+    from sp_jax.models import model as model_lib  # noqa: PLC0415
+    from sp_jax.models.config import ModelConfig  # noqa: PLC0415
+
+    source_cfg = ModelConfig.from_json(path)
+    # A plain source for a SpatialPoint model: load it as the plain model it is, then convert.
+    convert = model_cfg.depth.enabled and not source_cfg.depth.enabled
+    load_cfg = (
+        model_cfg.replace(depth={"input": "none"}, text={"vocab_size": source_cfg.text.vocab_size})
+        if convert
+        else model_cfg
+    )
+    if source_cfg.depth.enabled and not model_cfg.depth.enabled:
+        raise ValueError(f"{path}: a SpatialPoint checkpoint cannot start this config's RGB-only model")
+    if hf_checkpoint.is_sp_jax_folder(path):
+        _, params = hf_checkpoint.load_sp_jax_folder(path, shardings=param_sh)
+    else:
+        _, params = hf_checkpoint.load_hf_folder(path, config=load_cfg, shardings=param_sh)
+    if convert:
+        # Eager (the conversion reads its token ids as Python ints), on the sharded leaves; the few new arrays (the
+        # depth tower copy, the edited embedding) are then moved onto their target shardings.
+        params = model_lib.spatialpoint_from_qwen3vl(load_cfg, params, model_cfg.depth)[1]
+        checkpoint.check_param_shapes(params, target_params, str(path))
+        return jax.device_put(params, param_sh, donate=True)
+    checkpoint.check_param_shapes(params, target_params, str(path))
+    return params
