@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 import transformers
+
 from sp_jax.models.config import ModelConfig
 
 # Small ids for the special tokens so the tiny vocabulary can hold them.

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from hf_reference import hf_vision_to_params, tiny_config, tiny_hf_model
+from paths import REFERENCE_4B
 from test_text import hf_language_model_to_params
 
 from sp_jax.input_pipeline.positions import rope_index, token_types
@@ -186,7 +187,7 @@ def test_tiny_tree_matches_the_hf_model(tied):
 
 
 def test_4b_parameter_count():
-    config = ModelConfig.from_json("/work/shared/reference/qwen3vl_4b_instruct/config.json")
+    config = ModelConfig.from_json(REFERENCE_4B / "config.json")
     shapes = nn.unbox(jax.eval_shape(lambda: init_params(config, jax.random.key(0))))
     count = lambda tree: sum(int(np.prod(x.shape)) for x in jax.tree.leaves(tree))
     assert count(shapes) == 4_437_815_808

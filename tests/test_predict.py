@@ -17,6 +17,7 @@ import jax
 import numpy as np
 import pytest
 from hf_reference import tiny_config
+from paths import DATA
 from PIL import Image
 
 from sp_jax import predict as predict_lib
@@ -25,9 +26,7 @@ from sp_jax.hf import checkpoint
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
 from sp_jax.models.model import init_params
 
-RGBD = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "rgbd" / "tum"
-if not RGBD.is_dir():
-    RGBD = Path("/work/shared/data/rgbd/tum")
+RGBD = DATA / "rgbd" / "tum"
 needs_rgbd = pytest.mark.skipif(not RGBD.is_dir(), reason="real RGB-D frames (../shared/data/rgbd) not present")
 TUM_K = (525.0, 525.0, 319.5, 239.5)  # PROVENANCE: PrimeSense defaults used by Open3D for these frames
 TUM_SCALE = 0.2  # TUM_depth.png is metres * 5000 -> mm per unit = 1000 / 5000

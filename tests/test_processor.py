@@ -3,11 +3,11 @@
 import functools
 import json
 import types
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from paths import DATA
 from PIL import Image
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil, smart_resize
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel
@@ -17,7 +17,7 @@ from sp_jax import tokenizer as tk
 from sp_jax.input_pipeline import processor as proc
 from sp_jax.models.config import ModelConfig
 
-RGBD = Path(__file__).resolve().parents[2] / "shared/data/rgbd"
+RGBD = DATA / "rgbd"
 RGB_ONLY = ModelConfig()
 WITH_DEPTH = ModelConfig().replace(depth={"input": "spatialbot"})
 IMG, DPT, DPT_START, DPT_END, VS, VE = 151655, 151671, 151669, 151670, 151652, 151653

@@ -4,18 +4,16 @@ Needs the real benchmark at ../shared/data/roboafford_eval (skips when absent); 
 """
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from paths import DATA
 from PIL import Image
 
 from sp_jax import cli
 from sp_jax.eval import bench, metrics
 
-SRC = Path(__file__).resolve().parents[2] / "shared" / "data" / "roboafford_eval"
-if not SRC.is_dir():
-    SRC = Path("/work/shared/data/roboafford_eval")
+SRC = DATA / "roboafford_eval"
 pytestmark = pytest.mark.skipif(not (SRC / "annotations_normxy.json").is_file(), reason="RoboAfford-Eval not present")
 
 CATS = {"object affordance": "OAP", "object reference": "OAR", "spatial affordance": "SAL"}

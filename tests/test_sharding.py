@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 from hf_reference import tiny_config
 from jax.sharding import PartitionSpec
+from paths import REFERENCE_4B
 
 from sp_jax import sharding
 from sp_jax.hf import checkpoint
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, init_params
-
-REFERENCE_4B = "/work/shared/reference/qwen3vl_4b_instruct"
 
 
 def _abstract(config: ModelConfig):

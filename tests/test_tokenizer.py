@@ -1,13 +1,13 @@
 """Tokenizer: Qwen3-VL-4B added tokens and chat template, depth tokens at 151669–151671, export round trip."""
 
 import json
-from pathlib import Path
 
 import pytest
+from paths import REFERENCE_4B
 
 from sp_jax import tokenizer as tk
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared/reference/qwen3vl_4b_instruct"
+REFERENCE = REFERENCE_4B
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,16 @@ import pytest
 import torch
 import transformers
 from hf_reference import hf_vision_forward, hf_vision_to_params, tiny_config, tiny_hf_model
-from sp_jax.models.config import ModelConfig
-from sp_jax.models.vision import VisionTower
-from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
+from paths import REFERENCE_4B
 from transformers import vision_utils
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionModel
 
+from sp_jax.models.config import ModelConfig
+from sp_jax.models.vision import VisionTower
+from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
+
 TOL = 1e-4
-REFERENCE_4B = "/work/shared/reference/qwen3vl_4b_instruct/config.json"
+
 CONFIG = tiny_config()
 
 

@@ -1,0 +1,7 @@
+"""Where the shared, read-only reference material and real data live: `../shared` beside the repository."""
+
+from pathlib import Path
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+REFERENCE_4B = SHARED / "reference" / "qwen3vl_4b_instruct"
+DATA = SHARED / "data"
