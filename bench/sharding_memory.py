@@ -30,7 +30,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
-FOUR_B_DIR = "/work/shared/reference/qwen3vl_4b_instruct"
+# ../shared beside the repository (read-only reference files; never copied into the repo).
+FOUR_B_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../shared/reference/qwen3vl_4b_instruct")
 
 
 def leaf_bytes(shape, dtype) -> int:
