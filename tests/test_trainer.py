@@ -1,12 +1,14 @@
 """The trainer end to end on the grain pipeline: metrics files, resume, NaN and cross-stage errors, SIGKILL resume,
 the mini config overfitting and both stages on the real SpatialPoint model."""
 
+import hashlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import flax.linen as nn
 import jax
@@ -138,7 +140,10 @@ def test_resume_refuses_to_cross_stages_and_stage_errors(data_path, tmp_path):
         trainer.train(too_long, tmp_path / "long", model=tiny())
 
 
-def _cli(workdir, data_path, steps):
+STEPS = 7  # checkpoints at 3, 6 and 7 (ckpt_every=3)
+
+
+def _cli(workdir, data_path, steps=STEPS):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu")
     args = [
         sys.executable,
@@ -155,33 +160,95 @@ def _cli(workdir, data_path, steps):
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-@pytest.mark.slow
-def test_sigkill_resume_is_bitwise_exact(data_path, tmp_path):
-    steps = 7
-    full = _cli(tmp_path / "full", data_path, steps)
-    out, _ = full.communicate(timeout=900)
-    assert full.returncode == 0, out
+def _finish(proc) -> str:
+    out, _ = proc.communicate(timeout=900)
+    assert proc.returncode == 0, out
+    return out
 
-    killed = _cli(tmp_path / "killed", data_path, steps)
-    log = tmp_path / "killed" / "metrics.jsonl"
-    while not (log.exists() and any(json.loads(x)["step"] >= 4 for x in log.read_text().splitlines())):
-        assert killed.poll() is None, killed.stdout.read()
-        time.sleep(0.05)
-    killed.send_signal(signal.SIGKILL)
-    killed.wait()
-    assert steps not in read_jsonl(log)
-    resumed = _cli(tmp_path / "killed", data_path, steps)
-    out, _ = resumed.communicate(timeout=900)
-    assert resumed.returncode == 0, out
 
-    a, b = read_jsonl(tmp_path / "full" / "metrics.jsonl"), read_jsonl(log)
-    assert [a[s]["batch_crc32"] for s in range(1, steps + 1)] == [b[s]["batch_crc32"] for s in range(1, steps + 1)]
-    assert [a[s]["loss"] for s in range(1, steps + 1)] == [b[s]["loss"] for s in range(1, steps + 1)]
-    c = config(data_path)
-    target = jax.eval_shape(lambda: jax.tree.map(jnp.zeros_like, _mini_params(c)))
-    pa = checkpoint.restore_params(tmp_path / "full" / "checkpoints", target)
-    pb = checkpoint.restore_params(tmp_path / "killed" / "checkpoints", target)
+def _source_digest() -> str:
+    """Hash of the code the CLI runs. The checkout is shared: an edit to the model code between the reference run and
+    a resumed one changes the last bits of the trajectory (seen: steps 1-6 under the old `models/` code, step 7 under
+    the new gave loss 10.340324 instead of 10.340326), which must not be reported as a resume bug."""
+    root = Path(__file__).resolve().parents[1]
+    digest = hashlib.sha256()
+    for f in sorted(f for d in ("sp_jax", "models", "input_pipeline", "configs") for f in (root / d).rglob("*.py")):
+        digest.update(f.read_bytes())
+    return digest.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(data_path, tmp_path_factory):
+    """An uninterrupted CLI run of STEPS steps: the reference for the interrupted ones (and the code it ran)."""
+    workdir = tmp_path_factory.mktemp("full")
+    digest = _source_digest()
+    _finish(_cli(workdir, data_path))
+    return workdir, digest
+
+
+def _rows(log) -> list[dict]:
+    return [json.loads(x) for x in log.read_text().splitlines()] if log.exists() else []
+
+
+def _wait_until(proc, ready) -> None:
+    while not ready():
+        assert proc.poll() is None, proc.stdout.read()
+        time.sleep(0.02)
+
+
+def _assert_same_run(uninterrupted, workdir, data_path):
+    """Same batches, same losses at full precision, bitwise equal final parameters."""
+    reference, digest = uninterrupted
+    if _source_digest() != digest:
+        pytest.fail("the source tree changed during the test (shared checkout); the runs are not comparable, rerun")
+    a, b = read_jsonl(reference / "metrics.jsonl"), read_jsonl(workdir / "metrics.jsonl")
+    steps = range(1, STEPS + 1)
+    assert [a[s]["batch_crc32"] for s in steps] == [b[s]["batch_crc32"] for s in steps]
+    assert [a[s]["loss"] for s in steps] == [b[s]["loss"] for s in steps]
+    target = jax.eval_shape(lambda: jax.tree.map(jnp.zeros_like, _mini_params(config(data_path))))
+    pa = checkpoint.restore_params(reference / "checkpoints", target, step=STEPS)
+    pb = checkpoint.restore_params(workdir / "checkpoints", target, step=STEPS)
     jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), pa, pb)
+
+
+@pytest.mark.slow
+def test_sigkill_resume_is_bitwise_exact(data_path, tmp_path, uninterrupted):
+    """SIGKILL at three moments in one workdir, each followed by a restart: mid-training (after a checkpoint), while
+    the step-6 checkpoint is being written, and right after it is complete. The final run equals the uninterrupted."""
+    log, ckpts = tmp_path / "metrics.jsonl", tmp_path / "checkpoints"
+    kill_points = [
+        ("mid-training", lambda: any(r["step"] >= 4 for r in _rows(log))),
+        # Step 6's row is written just before its save starts; the save has not finished (no finalised folder).
+        ("during save", lambda: (ckpts / "6").exists() or any(r["step"] == 6 for r in _rows(log))),
+        ("after save", lambda: (ckpts / "6").is_dir()),
+    ]
+    resumed_from = []
+    for _, ready in kill_points:
+        proc = _cli(tmp_path, data_path)
+        _wait_until(proc, ready)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert STEPS not in read_jsonl(log)
+        resumed_from.append(checkpoint.Checkpointer(ckpts).latest_step())
+    assert resumed_from[0] == 3 and resumed_from[-1] == 6, resumed_from
+    _finish(_cli(tmp_path, data_path))
+    _assert_same_run(uninterrupted, tmp_path, data_path)
+
+
+@pytest.mark.slow
+def test_sigterm_saves_the_step_reached_and_resumes(data_path, tmp_path, uninterrupted):
+    log = tmp_path / "metrics.jsonl"
+    proc = _cli(tmp_path, data_path)
+    _wait_until(proc, lambda: any(r["step"] >= 1 for r in _rows(log)))
+    proc.send_signal(signal.SIGTERM)
+    _finish(proc)  # a clean exit, after saving
+    reached = max(r["step"] for r in _rows(log))
+    assert 1 < reached < STEPS  # stopped early, after the step it was in
+    assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == reached
+    before = len(_rows(log))
+    _finish(_cli(tmp_path, data_path))
+    assert [r["step"] for r in _rows(log)[before:]] == list(range(reached + 1, STEPS + 1))  # resumed from it
+    _assert_same_run(uninterrupted, tmp_path, data_path)
 
 
 def _mini_params(c):
@@ -280,3 +347,52 @@ def test_stage1_starts_from_a_hf_qwen3vl_checkpoint(tmp_path):
     hf_checkpoint.save_sp_jax_folder(model_cfg, params, tmp_path / "sp")
     _, again, _ = _stage1_init(tmp_path / "sp", {"data": 1, "fsdp": 4, "tensor": 2})
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)), params, again)
+
+
+def _tensorboard_scalars(workdir) -> dict[str, dict[int, float]]:
+    """tag -> {step: value} from the TFRecord event files (length, crc, Event proto, crc per record)."""
+    from tensorboardX.proto import event_pb2
+
+    scalars: dict[str, dict[int, float]] = {}
+    for path in (workdir / "tensorboard").glob("events.out.tfevents.*"):
+        data, pos = path.read_bytes(), 0
+        while pos < len(data):
+            n = int.from_bytes(data[pos : pos + 8], "little")
+            event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + n])
+            pos += 16 + n
+            for v in event.summary.value:
+                scalars.setdefault(v.tag, {})[event.step] = v.simple_value
+    return scalars
+
+
+@pytest.mark.slow
+def test_periodic_bench_evaluation_lands_in_metrics(data_path, tmp_path):
+    from PIL import Image
+
+    from sp_jax.eval import bench
+
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(tmp_path / "rgb.png")
+    mask = np.zeros((48, 64), bool)
+    mask[10:30, 20:50] = True
+    bench.save_mask(tmp_path / "mask.png", mask)
+    touch = {"kind": "touchable", "image": "rgb.png", "image_size": [64, 48], "mask": "mask.png", "depth_ref": None}
+    records = [{"id": f"t{i}", "category": "OAP", "question": "Point at it.", "answer": "[(400, 300, 800)]", **touch}
+               for i in range(2)]  # fmt: skip
+    bench.write_bench(tmp_path / "bench.jsonl", records)
+    c = config(data_path, eval_every=2, eval_bench=str(tmp_path / "bench.jsonl"), ckpt_every=1000)
+    c.stage2.num_steps = 3
+    result = trainer.train(c, tmp_path / "w")
+
+    rows = read_jsonl(tmp_path / "w" / "metrics.jsonl")
+    evals = {s: {k: v for k, v in r.items() if k.startswith("eval/")} for s, r in rows.items()}
+    assert [s for s, e in evals.items() if e] == [2]  # every eval_every steps, not at the other steps
+    ev = evals[2]
+    # The scorer's numbers: a random model's answers are scored (maybe 0), and nothing is missing from the bench.
+    assert 0.0 <= ev["eval/touchable/overall"] <= 1.0 and ev["eval/missing/n"] == 0, ev
+    assert {h["step"] for h in result.history if "eval/touchable/overall" in h} == {2}
+    predictions = (tmp_path / "w" / "eval" / "step_2" / "predictions.jsonl").read_text().splitlines()
+    assert sorted(json.loads(x)["id"] for x in predictions) == ["t0", "t1"]
+    tb = _tensorboard_scalars(tmp_path / "w")
+    assert tb["eval/touchable/overall"] == {2: pytest.approx(ev["eval/touchable/overall"])}
+    assert sorted(tb["loss"]) == [1, 2, 3]
