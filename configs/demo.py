@@ -30,9 +30,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         "mrope_section": (8, 4, 4),
     }
     c.model.tie_word_embeddings = True
-    c.data.update(seq_len=160, max_answer_tokens=48, image_size=128)
-    c.optim.update(lr=1e-3, warmup_frac=0.05, clip_norm=1.0, weight_decay=0.0)
-    c.stage1.update(num_steps=-1, epochs=2.0)
-    c.stage2.update(num_steps=-1, epochs=4.0)
+    # Synthetic answers reach 66 supervised tokens (4 points + <|im_end|>); 48 stopped training at the first such row.
+    c.data.update(seq_len=176, max_answer_tokens=80, image_size=128)
+    c.optim.update(lr=2e-3, warmup_frac=0.05, clip_norm=1.0, weight_decay=0.0)
+    # Stage 1 moves the loss little while the LM is a frozen random init, so the time budget goes to stage 2.
+    c.stage1.update(num_steps=-1, epochs=0.25)
+    c.stage2.update(num_steps=-1, epochs=2.25)
     c.train.update(batch_size=8, grad_accum=1, log_every=5, ckpt_every=100, keep=2, eval_every=0)
     return common.apply_variants(c, arg)
