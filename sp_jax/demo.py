@@ -336,7 +336,8 @@ def write_report(
         "# sp-jax demo report\n",
         f"Config `{args.config or default_config_path()}`; data: {args.scenes} synthetic scenes "
         f"({args.bench_scenes} held out as the bench), {config.data.image_size}px. Decoding: greedy, batch "
-        f"{args.eval_batch_size}. Wall time {timings['total']:.0f} s on {os.cpu_count()} CPUs "
+        f"{args.eval_batch_size}. Wall time of this invocation (reused phases take ~0 s) "
+        f"{timings['total']:.0f} s on {os.cpu_count()} CPUs "
         f"(load average at the end {load[0]:.1f}); per phase: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items() if k != "total")
         + ".\n",
