@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from hf_reference import hf_vision_to_params, tiny_config, tiny_hf_model
-from paths import REFERENCE_4B
+from paths import REFERENCE_4B, needs_reference_4b
 from test_text import hf_language_model_to_params
 
 from sp_jax.input_pipeline.positions import rope_index, token_types
@@ -186,6 +186,7 @@ def test_tiny_tree_matches_the_hf_model(tied):
     assert sum(x.size for x in jax.tree.leaves(converted)) == sum(p.numel() for p in hf.parameters())
 
 
+@needs_reference_4b
 def test_4b_parameter_count():
     config = ModelConfig.from_json(REFERENCE_4B / "config.json")
     shapes = nn.unbox(jax.eval_shape(lambda: init_params(config, jax.random.key(0))))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from hf_reference import tiny_config
 from jax.sharding import PartitionSpec
-from paths import REFERENCE_4B
+from paths import REFERENCE_4B, needs_reference_4b
 
 from sp_jax import sharding
 from sp_jax.hf import checkpoint
@@ -45,6 +45,7 @@ def test_rules_fall_back_when_a_dimension_does_not_divide():
         spec(("nonsense",), (4,))
 
 
+@needs_reference_4b
 def test_4b_fits_the_replication_budget():
     config = ModelConfig.from_json(REFERENCE_4B)
     abstract = _abstract(config)

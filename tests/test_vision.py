@@ -1,6 +1,5 @@
 """Vision tower and its host-side layout against HF transformers' `Qwen3VLVisionModel` (tiny, fully random)."""
 
-import os
 
 import flax.linen as nn
 import jax
@@ -10,7 +9,7 @@ import pytest
 import torch
 import transformers
 from hf_reference import hf_vision_forward, hf_vision_to_params, tiny_config, tiny_hf_model
-from paths import REFERENCE_4B
+from paths import REFERENCE_4B, needs_reference_4b
 from transformers import vision_utils
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionModel
 
@@ -217,7 +216,7 @@ def test_tower_rejects_bad_config_and_inputs(params):
         VisionTower(CONFIG).apply({"params": params}, {**inputs, "pixel_values": np.zeros((4, 768), np.float32)})
 
 
-@pytest.mark.skipif(not os.path.exists(REFERENCE_4B), reason="Qwen3-VL-4B reference config.json absent")
+@needs_reference_4b
 def test_real_4b_tower_shapes_match_hf():
     """The 4B tower (eval_shape, nothing allocated) has exactly HF's parameter count: 415,347,712."""
     config = ModelConfig.from_json(REFERENCE_4B)
