@@ -160,9 +160,9 @@ def _cli(workdir, data_path, steps=STEPS):
     return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _finish(proc) -> str:
+def _finish(proc, returncode: int = 0) -> str:
     out, _ = proc.communicate(timeout=900)
-    assert proc.returncode == 0, out
+    assert proc.returncode == returncode, out
     return out
 
 
@@ -183,6 +183,14 @@ def uninterrupted(data_path, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("full")
     digest = _source_digest()
     _finish(_cli(workdir, data_path))
+    # A finished `sp-jax train` exports its parameters as an sp-jax folder equal to the last checkpoint's.
+    from sp_jax.hf.checkpoint import load_sp_jax_folder
+
+    target = jax.eval_shape(lambda: jax.tree.map(jnp.zeros_like, _mini_params(config(data_path))))
+    _, exported = load_sp_jax_folder(workdir / "model")
+    saved = checkpoint.restore_params(workdir / "checkpoints", target, step=STEPS)
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), exported, saved)
+    assert (workdir / "model" / "tokenizer.json").is_file()
     return workdir, digest
 
 
@@ -241,7 +249,7 @@ def test_sigterm_saves_the_step_reached_and_resumes(data_path, tmp_path, uninter
     proc = _cli(tmp_path, data_path)
     _wait_until(proc, lambda: any(r["step"] >= 1 for r in _rows(log)))
     proc.send_signal(signal.SIGTERM)
-    _finish(proc)  # a clean exit, after saving
+    _finish(proc, returncode=143)  # a clean exit, after saving
     reached = max(r["step"] for r in _rows(log))
     assert 1 < reached < STEPS  # stopped early, after the step it was in
     assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == reached

@@ -13,6 +13,7 @@ import importlib.util
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import ml_collections
 
@@ -83,8 +84,22 @@ def main(argv: list[str]) -> int:
     from sp_jax.train.trainer import train  # noqa: PLC0415  (jax import only once the arguments are valid)
 
     result = train(config, args.workdir)
+    if result.preempted:
+        print(f"stage {config.train.stage} stopped at step {int(result.state.step)} (SIGTERM); saved, rerun to resume")
+        return 143
     last = result.history[-1] if result.history else {}
     print(
         f"stage {config.train.stage} done at step {int(result.state.step)}: loss {last.get('loss', float('nan')):.6f}"
     )
+    model_dir = export_model(config, result.state.params, Path(args.workdir) / "model")
+    print(f"model: {model_dir} (an sp-jax folder: `sp-jax convert {model_dir} OUT --to hf`, `sp-jax predict`)")
     return 0
+
+
+def export_model(config: ml_collections.ConfigDict, params: Any, path: Path) -> Path:
+    """The finished stage's parameters as an sp-jax folder (config.json, orbax params, tokenizer/processor files)."""
+    from sp_jax import tokenizer  # noqa: PLC0415
+    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
+    from sp_jax.hf.checkpoint import save_sp_jax_folder  # noqa: PLC0415
+
+    return save_sp_jax_folder(model_config_from(config), params, path, write_extra=tokenizer.save_tokenizer_files)
