@@ -11,8 +11,8 @@ optimiser (every parameter trainable: AdamW mu + nu, so the heaviest stage), sha
 `state_shardings`. Per-device bytes are the sum over leaves of the shard shape's bytes on device 0 (the shardings are
 even, so every device holds the same). The target is `per_device / (total / 8) <= 1.1`.
 
-RGB-only models (`depth.input='none'`): the depth tower is not implemented in `models/model.py` yet. SpatialPoint's
-dual-tower model adds a second copy of the vision tower's 415M (4B) parameters, which the same rules shard the same way.
+Configs: the 4B and demo models RGB-only (`depth.input='none'`) and as SpatialPoint (`*_spatialpoint`: the dual-tower
+model, a second copy of the vision tower under the same rules).
 """
 
 from __future__ import annotations
@@ -168,8 +168,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.tiny:
         configs["tiny"] = common.baseline_config(tiny=True)
     else:
-        configs["4b"] = ModelConfig.from_json(FOUR_B_DIR).replace(depth={"input": "none"})
+        four_b = ModelConfig.from_json(FOUR_B_DIR)
+        configs["4b"] = four_b.replace(depth={"input": "none"})
+        configs["4b_spatialpoint"] = four_b.replace(depth={"input": "spatialbot"})  # + the depth tower (dual)
         configs["demo"] = model_config_from(demo.get_config("rgb_only"))
+        configs["demo_spatialpoint"] = model_config_from(demo.get_config())
     result: dict = {"bench": "sharding_memory", "devices": jax.device_count(), "state": "params + AdamW (stage 2)"}
     for name, cfg in configs.items():
         common.log(f"{name}: abstract state ...")
