@@ -107,9 +107,10 @@ def compiled_demo_memory(config_name: str = "demo") -> dict:
     from sp_jax import sharding  # noqa: PLC0415
     from sp_jax.configs import demo  # noqa: PLC0415
     from sp_jax.configs.common import STAGE2, model_config_from  # noqa: PLC0415
-    from sp_jax.models.model import SpatialPointModel, init_params  # noqa: PLC0415
+    from sp_jax.models.model import init_params  # noqa: PLC0415
     from sp_jax.train import optim  # noqa: PLC0415
-    from sp_jax.train.step import ModelFns, init_state, make_train_step, state_shardings  # noqa: PLC0415
+    from sp_jax.train.step import init_state, make_train_step, state_shardings  # noqa: PLC0415
+    from sp_jax.train.trainer import build_model  # noqa: PLC0415
 
     c = demo.get_config("rgb_only")
     cfg = model_config_from(c)
@@ -127,11 +128,7 @@ def compiled_demo_memory(config_name: str = "demo") -> dict:
     stacked_sh = jax.tree.map(
         lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
     )
-    module = SpatialPointModel(cfg)
-    fns = ModelFns(
-        lambda p, x: module.apply({"params": p}, x), lambda p, h: module.apply({"params": p}, h, method="logits")
-    )
-    step = make_train_step(fns, opt, state_sh, stacked_sh, c.data.max_answer_tokens)
+    step = make_train_step(build_model(cfg).fns, opt, state_sh, stacked_sh, c.train.logits_chunk)
     state_arg = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, state_sh)
     batch_arg = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), stacked, stacked_sh)
     mem = step.lower(state_arg, batch_arg).compile().memory_analysis()

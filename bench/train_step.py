@@ -10,7 +10,8 @@ AdamW (lr 1e-5, b=(0.9, 0.999), eps 1e-8, no weight decay), f32, RGB-only Qwen3-
 runs with `torch.set_num_threads(2)`; XLA:CPU with its defaults (one device, its own thread pool over all cores).
 
 FLOPs (qwen3vl_spec §7.4, multiply-add = 2, training = 3x forward) count what each side computes: sp-jax applies the
-151936-wide LM head only at the `max_answer_tokens` gathered positions, HF at every position. `achieved_flops_per_s`
+151936-wide LM head only at the supervised positions (in `--logits-chunk` row chunks, the last one padded), HF at
+every position. `achieved_flops_per_s`
 is sp-jax's counted FLOPs per step over its median step time; `matmul_peak_flops_per_s` is the best rate of a large
 jitted f32 matmul in the same process (sampled between the timed steps and once more at the end); `fraction_of_peak`
 is their ratio. The sp-jax and HF steps are timed interleaved (one each, repeated) so that load changes on a shared
@@ -29,7 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 
 
-def flops_per_sample(config, seq_len: int, head_positions: int, patches: int) -> dict[str, float]:
+def flops_per_sample(config, seq_len: int, head_positions: float, patches: int) -> dict[str, float]:
     text = common.text_forward_flops(config, seq_len, head_positions)
     vision = common.vision_forward_flops(config, patches)
     forward = sum(text.values()) + vision
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--instruction-tokens", type=int, default=None)
     p.add_argument("--answer-tokens", type=int, default=20)
-    p.add_argument("--max-answer-tokens", type=int, default=24, help="sp-jax's static number of logit positions")
+    p.add_argument("--logits-chunk", type=int, default=32, help="sp-jax's LM-head rows per chunk (train.logits_chunk)")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--matmul-n", type=int, default=None)
@@ -75,9 +76,10 @@ def main(argv: list[str] | None = None) -> None:
 
     from sp_jax import sharding  # noqa: PLC0415
     from sp_jax.configs.common import STAGE2, base_config  # noqa: PLC0415
-    from sp_jax.models.model import SpatialPointModel, check_batch, init_params  # noqa: PLC0415
+    from sp_jax.models.model import check_batch, init_params  # noqa: PLC0415
     from sp_jax.train import optim  # noqa: PLC0415
-    from sp_jax.train.step import ModelFns, init_state, make_train_step, state_shardings  # noqa: PLC0415
+    from sp_jax.train.step import init_state, make_train_step, state_shardings  # noqa: PLC0415
+    from sp_jax.train.trainer import build_model  # noqa: PLC0415
 
     load_before = common.loadavg()
     config = common.baseline_config(tiny)
@@ -88,10 +90,9 @@ def main(argv: list[str] | None = None) -> None:
     micro = common.sp_jax_train_batch(config, hf_batch)
     check_batch(micro, config)
     seq_len = micro["input_ids"].shape[1]
-    supervised = int(micro["loss_mask"].sum(axis=1).max())
-    k = args.max_answer_tokens
-    if supervised > k:
-        raise SystemExit(f"--max-answer-tokens {k} < {supervised} supervised tokens per row")
+    supervised = float(micro["loss_mask"].sum()) / batch
+    chunk = args.logits_chunk
+    head_rows = -(-int(micro["loss_mask"].sum()) // chunk) * chunk / batch  # computed per sample, padding included
     patches = (image_size // config.vision.patch_size) ** 2
 
     # --- sp-jax: the project's train step, single device ------------------------------------------------------------
@@ -104,16 +105,11 @@ def main(argv: list[str] | None = None) -> None:
     abstract_state = jax.eval_shape(lambda p: init_state(p, opt), params)
     state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
     state = jax.jit(lambda p: init_state(p, opt), out_shardings=state_sh)(jax.device_put(params))
-    module = SpatialPointModel(config)
-    fns = ModelFns(
-        hidden=lambda p, b: module.apply({"params": p}, b),
-        logits=lambda p, h: module.apply({"params": p}, h, method="logits"),
-    )
     stacked = jax.tree.map(lambda x: np.asarray(x)[None], micro)  # grad_accum = 1
     stacked_sh = jax.tree.map(
         lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
     )
-    step_fn = make_train_step(fns, opt, state_sh, stacked_sh, k)
+    step_fn = make_train_step(build_model(config).fns, opt, state_sh, stacked_sh, chunk)
     device_batch = jax.device_put(stacked, stacked_sh)
 
     holder = {"state": state, "metrics": None}
@@ -174,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
         peak["best_flops_per_s"] = max(peak["best_flops_per_s"], interleaved_peak)
     load_after = common.loadavg()
 
-    sp_flops = flops_per_sample(config, seq_len, k, patches)
+    sp_flops = flops_per_sample(config, seq_len, head_rows, patches)
     hf_flops = flops_per_sample(config, seq_len, seq_len, patches)
     useful = flops_per_sample(config, seq_len, supervised, patches)
     sp_rate = batch / sp_t["median_s"]
@@ -194,8 +190,8 @@ def main(argv: list[str] | None = None) -> None:
         "matmul": peak,
         "flops_counted": (
             "spec 7.4, multiply-add=2, train=3x forward; decoder over all T tokens (causal attention S/2 keys), vision "
-            "tower over all patches, LM head at sp-jax's max_answer_tokens gathered positions (sp_jax) or at all T "
-            "positions (hf); useful = LM head at the supervised positions only"
+            "tower over all patches, LM head at sp-jax's supervised rows in logits_chunk chunks (sp_jax) or at all "
+            "T positions (hf); useful = LM head at the supervised positions only"
         ),
         "flops_per_sample": {"sp_jax": sp_flops, "hf": hf_flops, "useful": useful},
         "initial_loss": {"sp_jax": sp_first_loss, "hf": hf_first_loss},
@@ -207,7 +203,8 @@ def main(argv: list[str] | None = None) -> None:
             "image_tokens": patches // config.vision.spatial_merge_size**2,
             "seq_len": seq_len,
             "supervised_tokens_per_sample": supervised,
-            "max_answer_tokens": k,
+            "logits_chunk": chunk,
+            "lm_head_rows_per_sample": head_rows,
             "params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
             "vision": {"depth": config.vision.depth, "hidden": config.vision.hidden_size},
             "text": {

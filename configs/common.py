@@ -60,7 +60,7 @@ def base_config() -> ml_collections.ConfigDict:
             "path": "",  # data set folder (TFDS ArrayRecord, written by `sp-jax data`)
             "split": "train",
             "seq_len": 512,  # static token length per sample; longer samples are an error, never truncated
-            "max_answer_tokens": 64,  # static number of supervised positions per sample (logits only there)
+            "max_answer_tokens": 64,  # longest answer a sample may supervise (and eval may generate), in tokens
             "image_size": 256,
             "shuffle_seed": 0,
             "num_workers": 0,
@@ -88,6 +88,7 @@ def base_config() -> ml_collections.ConfigDict:
             "init_from": "",  # stage 2: a stage-1 workdir; only its parameters are taken (fresh optimiser)
             "batch_size": 8,  # global, per optimiser step (micro-batch x grad_accum)
             "grad_accum": 1,
+            "logits_chunk": 64,  # LM-head rows computed at once per batch shard (memory: chunk x vocab floats)
             "seed": 0,
             "log_every": 10,
             "ckpt_every": 500,

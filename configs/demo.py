@@ -36,5 +36,5 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Stage 1 moves the loss little while the LM is a frozen random init, so the time budget goes to stage 2.
     c.stage1.update(num_steps=-1, epochs=0.25)
     c.stage2.update(num_steps=-1, epochs=2.25)
-    c.train.update(batch_size=8, grad_accum=1, log_every=5, ckpt_every=100, keep=2, eval_every=0)
+    c.train.update(batch_size=8, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=0)
     return common.apply_variants(c, arg)

@@ -157,6 +157,13 @@ def init_params(config: ModelConfig, rng: Array) -> dict[str, Any]:
     return depth_tower_from_rgb(dict(params), config)
 
 
+def lm_head_params(config: ModelConfig, params: dict[str, Any]) -> dict[str, Any]:
+    """The subtree `SpatialPointModel.logits` reads: the token embedding when tied, else `lm_head/`."""
+    if config.tie_word_embeddings:
+        return {"language_model": {"embed_tokens": params["language_model"]["embed_tokens"]}}
+    return {"lm_head": params["lm_head"]}
+
+
 class SpatialPointModel(nn.Module):
     """Parameters `visual/`, `language_model/`, untied `lm_head/` and, with a dual depth tower, `depth_visual/`."""
 

@@ -44,7 +44,8 @@ class Toy(nn.Module):
 MODEL = Toy()
 FNS = st.ModelFns(
     hidden=lambda p, b: MODEL.apply({"params": p}, b),
-    logits=lambda p, h: MODEL.apply({"params": p}, h, method=Toy.lm_head),
+    head=lambda p: {"embedding": p["embedding"]},
+    logits=lambda head, h: MODEL.apply({"params": head}, h, method=Toy.lm_head),
 )
 
 
@@ -89,7 +90,7 @@ def host(tree):
 def run_steps(mesh, rules, n=3):
     opt, state, ssh, bsh = setup(mesh, rules)
     before = host(state.params)
-    fn = st.make_train_step(FNS, opt, ssh, bsh, max_answer_tokens=8)
+    fn = st.make_train_step(FNS, opt, ssh, bsh, logits_chunk=4)
     history = []
     for i in range(n):
         state, m = fn(state, jax.device_put(stack(micro_batch(i)), bsh))
@@ -97,22 +98,10 @@ def run_steps(mesh, rules, n=3):
     return before, state, history
 
 
-def test_gather_supervised_matches_numpy():
-    b = micro_batch(3)
-    hidden = np.random.default_rng(1).normal(size=(8, 16, H)).astype(np.float32)
-    h, t, w = st.gather_supervised(jnp.asarray(hidden), jnp.asarray(b["loss_mask"]), jnp.asarray(b["targets"]), k=6)
-    for row in range(8):
-        (idx,) = np.nonzero(b["loss_mask"][row])
-        n = len(idx)
-        np.testing.assert_array_equal(np.asarray(h[row, :n]), hidden[row, idx])
-        np.testing.assert_array_equal(np.asarray(t[row, :n]), b["targets"][row, idx])
-        np.testing.assert_array_equal(np.asarray(w[row]), (np.arange(6) < n).astype(np.float32))
-
-
 def test_loss_is_answer_only_cross_entropy():
     b = micro_batch(0)
     opt, state, _, _ = setup(sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), common.STAGE2)
-    grads_fn = st.accumulated_grads(FNS, opt.trainable, max_answer_tokens=8)
+    grads_fn = st.accumulated_grads(FNS, opt.trainable, chunk=4)
     _, m = grads_fn(state.params, stack(b))
     logits = np.asarray(MODEL.apply({"params": state.params}, b, method=lambda mdl, x: mdl.lm_head(mdl(x))))
     logp = (
@@ -152,9 +141,11 @@ def test_sharded_step_equals_single_device():
     results = []
     for mesh in (sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), sharding.make_mesh(2, 2, 2)):
         opt, state, ssh, bsh = setup(mesh, common.STAGE2)
-        grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, 8), in_shardings=(ssh.params, bsh))
+        grads_fn = jax.jit(
+            st.accumulated_grads(FNS, opt.trainable, st.batch_shards(bsh), chunk=4), in_shardings=(ssh.params, bsh)
+        )
         g, m = grads_fn(state.params, jax.device_put(batch, bsh))
-        fn = st.make_train_step(FNS, opt, ssh, bsh, max_answer_tokens=8)
+        fn = st.make_train_step(FNS, opt, ssh, bsh, logits_chunk=4)
         state, m2 = fn(state, jax.device_put(batch, bsh))
         results.append((host(g), metrics.to_host(m), host(state.params)))
     (g1, m1, p1), (g8, m8, p8) = results
@@ -166,7 +157,7 @@ def test_sharded_step_equals_single_device():
 def test_grad_accumulation_equals_one_big_batch():
     mesh = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
     opt, state, _, _ = setup(mesh, common.STAGE2)
-    grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, 8))
+    grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, chunk=4))
     big = micro_batch(5, b=8)
     # Split the way the pipeline emits micro-batches: positions on axis 1, packed vision patches per sample.
     halves = [
@@ -188,7 +179,7 @@ def test_fsdp8_state_bytes_per_device_from_compiled_step():
     mesh = sharding.make_mesh(1, 8, 1)
     opt, state, ssh, bsh = setup(mesh, common.STAGE2)
     batch = jax.device_put(stack(micro_batch(0)), bsh)
-    compiled = st.make_train_step(FNS, opt, ssh, bsh, 8).lower(state, batch).compile()
+    compiled = st.make_train_step(FNS, opt, ssh, bsh).lower(state, batch).compile()
     batch_bytes = sum(x.addressable_shards[0].data.nbytes for x in jax.tree.leaves(batch))
     per_device = compiled.memory_analysis().argument_size_in_bytes - batch_bytes
     unsharded = sum(x.nbytes for x in jax.tree.leaves(host(state)))

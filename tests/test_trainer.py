@@ -79,7 +79,8 @@ def tiny(poison=False) -> trainer.Model:
         init=lambda rng: {"language_model": m.init(rng, _example())["params"]},
         fns=st.ModelFns(
             hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
-            logits=lambda p, h: m.apply({"params": p["language_model"]}, h, method="logits"),
+            head=lambda p: {"embedding": p["language_model"]["embedding"]},
+            logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
         ),
     )
 

@@ -36,23 +36,23 @@ def vision_forward_flops(v: VisionConfig, patches: int) -> float:
 
 
 def train_flops_per_step(
-    cfg: ModelConfig, batch_size: int, seq_len: int, max_answer_tokens: int, patches_per_image: int
+    cfg: ModelConfig, batch_size: int, seq_len: int, supervised_tokens: float, patches_per_image: int
 ) -> float:
     """Model FLOPs of one optimiser step (forward + backward = 3x forward) on `batch_size` padded samples.
 
     Counts what the step computes: the decoder over all `seq_len` positions (causal attention: seq_len/2 keys on
-    average), the LM head only at the `max_answer_tokens` gathered positions, and one RGB image plus (when depth is
-    enabled) one depth image per sample through a tower. Frozen stage-1 weights are counted like trainable ones (the
-    usual MFU convention), so stage-1 MFU is an upper bound on work done.
+    average), the LM head at the step's `supervised_tokens` (all samples together; padding chunks are skipped), and one
+    RGB image plus (when depth is enabled) one depth image per sample through a tower. Frozen stage-1 weights are
+    counted like trainable ones (the usual MFU convention), so stage-1 MFU is an upper bound on work done.
     """
     t = cfg.text
     nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
     layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
     lm = seq_len * (2 * t.num_hidden_layers * layer + 4 * t.num_hidden_layers * nh * hd * seq_len / 2)
-    head = max_answer_tokens * 2 * t.vocab_size * h
+    head = 2 * t.vocab_size * h
     images = 2 if cfg.depth.enabled else 1
     vision = images * vision_forward_flops(cfg.vision, patches_per_image)
-    return 3.0 * batch_size * (lm + head + vision)
+    return 3.0 * (batch_size * (lm + vision) + supervised_tokens * head)
 
 
 def measure_matmul_flops(n: int = 1024, repeats: int = 20) -> float:

@@ -5,14 +5,14 @@ The batch that reaches the step holds `grad_accum` micro-batches stacked on a ne
 scans over `A`, summing cross-entropy and token counts, and divides once at the end, so the loss is the token-weighted
 mean over the whole optimiser batch however it is split.
 
-Logits are computed only at supervised positions: each row's `loss_mask` positions are gathered (up to the static
-`max_answer_tokens`, checked on the host) from the final hidden states `[B, T, H]` into `[B, K, H]`, and only those go
-through the `[H, V]` LM head. With V = 151936 that head dominates a full-sequence step otherwise.
+Logits are computed only at supervised positions, in chunks, for only as many chunks as the batch's answers fill
+(`sp_jax.train.loss`): with V = 151936 the LM head dominates a small model's step otherwise.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from sp_jax.train import loss
 from sp_jax.train.optim import Optimizer
 
 Batch = dict[str, Any]
@@ -32,7 +33,8 @@ class ModelFns:
     """The two pure functions the step needs from a model, on the canonical parameter tree."""
 
     hidden: Callable[[Any, Batch], jax.Array]  # (params, micro-batch) -> final-normed hidden states [B, T, H]
-    logits: Callable[[Any, jax.Array], jax.Array]  # (params, hidden [..., H]) -> logits [..., V]
+    head: Callable[[Any], Any]  # params -> the subtree the LM head reads (so only it enters the chunked loss)
+    logits: Callable[[Any, jax.Array], jax.Array]  # (head subtree, hidden [..., H]) -> logits [..., V]
 
 
 @flax.struct.dataclass
@@ -63,31 +65,26 @@ def state_shardings(abstract_state: TrainState, param_shardings: Any, opt: Optim
     return TrainState(step=replicated, params=param_shardings, opt_state=opt_sh)
 
 
-def gather_supervised(hidden: jax.Array, loss_mask: jax.Array, targets: jax.Array, k: int):
-    """The first `k` supervised positions of each row.
+def loss_sums(fns: ModelFns, params: Any, batch: Batch, groups: int, chunk: int) -> tuple[jax.Array, dict]:
+    """Summed cross-entropy over supervised tokens of one micro-batch, with token and correct counts.
 
-    hidden [B, T, H], loss_mask [B, T], targets [B, T] -> hidden [B, K, H], targets [B, K], weights [B, K].
-    Rows with fewer than `k` supervised tokens are padded with weight 0 (the host rejects rows with more).
+    `groups`: batch shards (the supervised rows are gathered within each); `chunk`: LM-head rows per shard at once.
     """
-    idx = jax.vmap(lambda m: jnp.nonzero(m > 0, size=k, fill_value=0)[0])(loss_mask)  # [B, K]
-    valid = jnp.arange(k)[None, :] < jnp.sum(loss_mask > 0, axis=1, keepdims=True)
-    h = jnp.take_along_axis(hidden, idx[..., None], axis=1)
-    t = jnp.take_along_axis(targets, idx, axis=1)
-    w = jnp.where(valid, jnp.take_along_axis(loss_mask, idx, axis=1), 0.0).astype(jnp.float32)
-    return h, t, w
-
-
-def loss_sums(fns: ModelFns, params: Any, batch: Batch, max_answer_tokens: int) -> tuple[jax.Array, dict]:
-    """Summed cross-entropy over supervised tokens of one micro-batch, with token and correct counts."""
     hidden = fns.hidden(params, batch)
-    h, t, w = gather_supervised(hidden, batch["loss_mask"], batch["targets"], max_answer_tokens)
-    logits = fns.logits(params, h).astype(jnp.float32)  # [B, K, V]; CE in fp32 even under bf16 compute
-    ce = optax.softmax_cross_entropy_with_integer_labels(logits, t)
-    correct = (jnp.argmax(logits, axis=-1) == t).astype(jnp.float32)
-    return jnp.sum(ce * w), {"tokens": jnp.sum(w), "correct": jnp.sum(correct * w)}
+    rows, targets, weights, counts = loss.supervised_rows(hidden, batch["loss_mask"], batch["targets"], groups, chunk)
+    ce, correct = loss.chunked_cross_entropy(fns.logits, chunk, fns.head(params), rows, targets, weights, counts)
+    return ce, {"tokens": jnp.sum(weights), "correct": correct}
 
 
-def accumulated_grads(fns: ModelFns, trainable: Any, max_answer_tokens: int) -> Callable:
+def batch_shards(batch_shardings: Batch) -> int:
+    """How many ways the micro-batch axis is split: the mesh axes on `input_ids`' batch axis (behind `[A]`)."""
+    s = batch_shardings["input_ids"]
+    axes = s.spec[1] if len(s.spec) > 1 else None
+    axes = () if axes is None else (axes,) if isinstance(axes, str) else tuple(axes)
+    return math.prod(s.mesh.shape[a] for a in axes)
+
+
+def accumulated_grads(fns: ModelFns, trainable: Any, groups: int = 1, chunk: int = 64) -> Callable:
     """`grads(params, batch) -> (grads, metrics)` over the `[A, ...]` micro-batch stack.
 
     Gradients are taken w.r.t. trainable leaves only (frozen weights get no gradient buffers at all) and returned as
@@ -109,7 +106,7 @@ def accumulated_grads(fns: ModelFns, trainable: Any, max_answer_tokens: int) -> 
 
         def micro(acc, mb):
             (ce, aux), g = jax.value_and_grad(
-                lambda tp: loss_sums(fns, merge(tp, frozen_p), mb, max_answer_tokens), has_aux=True
+                lambda tp: loss_sums(fns, merge(tp, frozen_p), mb, groups, chunk), has_aux=True
             )(train_p)
             g_acc, ce_acc, aux_acc = acc
             return (jax.tree.map(jnp.add, g_acc, g), ce_acc + ce, jax.tree.map(jnp.add, aux_acc, aux)), None
@@ -135,10 +132,13 @@ def make_train_step(
     opt: Optimizer,
     shardings: TrainState,
     batch_shardings: Batch,
-    max_answer_tokens: int,
+    logits_chunk: int = 64,
 ) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
-    """`train_step(state, batch) -> (state, metrics)`, jitted with explicit shardings, donating `state`."""
-    grads_fn = accumulated_grads(fns, opt.trainable, max_answer_tokens)
+    """`train_step(state, batch) -> (state, metrics)`, jitted with explicit shardings, donating `state`.
+
+    `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time).
+    """
+    grads_fn = accumulated_grads(fns, opt.trainable, batch_shards(batch_shardings), logits_chunk)
 
     def step(state: TrainState, batch: Batch):
         grads, metrics = grads_fn(state.params, batch)

@@ -12,6 +12,7 @@ checked, so a NaN never reaches disk.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import signal
@@ -79,7 +80,8 @@ def build_model(model_cfg: Any) -> Model:
     module = model_lib.SpatialPointModel(model_cfg)
     fns = ModelFns(
         hidden=lambda p, b: module.apply({"params": p}, b),
-        logits=lambda p, h: module.apply({"params": p}, h, method="logits"),
+        head=lambda p: model_lib.lm_head_params(model_cfg, p),
+        logits=lambda head, h: module.apply({"params": head}, h, method="logits"),
     )
     return Model(
         init=lambda rng: model_lib.init_params(model_cfg, rng),
@@ -247,7 +249,12 @@ def train(
             )
         dt = now - last_done
         last_done = now
-        m.update(step_time=dt, tokens_per_s=host["tokens"] / dt, mfu=flops / dt / peak, batch_crc32=host["crc32"])
+        m.update(
+            step_time=dt,
+            tokens_per_s=host["tokens"] / dt,
+            mfu=flops(m["tokens"]) / dt / peak,
+            batch_crc32=host["crc32"],
+        )
         m["lr"] = next(v for k, v in m.items() if k.startswith("lr/"))
         if step % tc.log_every == 0 or step == total:
             writer.write(step, m)
@@ -271,13 +278,13 @@ def train(
                 batch = jax.tree.map(lambda *xs: np.stack(xs), *micros)
                 if step_fn is None:
                     stacked_sh = _stacked_shardings(micros[0], mesh)
-                    step_fn = make_train_step(model.fns, opt, state_sh, stacked_sh, config.data.max_answer_tokens)
-                    flops = metrics.train_flops_per_step(
+                    step_fn = make_train_step(model.fns, opt, state_sh, stacked_sh, tc.logits_chunk)
+                    flops = functools.partial(
+                        metrics.train_flops_per_step,
                         model_cfg,
                         tc.batch_size,
                         config.data.seq_len,
-                        config.data.max_answer_tokens,
-                        (config.data.image_size // model_cfg.vision.patch_size) ** 2,
+                        patches_per_image=(config.data.image_size // model_cfg.vision.patch_size) ** 2,
                     )
                 global_batch = jax.tree.map(
                     lambda x, s: jax.make_array_from_process_local_data(s, x), batch, stacked_sh

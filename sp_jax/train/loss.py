@@ -1,0 +1,145 @@
+"""Answer-only cross-entropy through the LM head, computed in row chunks that skip padding.
+
+With V = 151936 the LM head dominates a small model's step, and answers are short and of uneven length. So:
+
+1. `supervised_rows` moves each batch shard's supervised positions to the front of one flat row axis
+   (hidden `[B, T, H]` → `[G, N, H]`, G = batch shards, so the gather never crosses a shard): the padding of one
+   sequence's short answer is filled by the next sequence's tokens instead of being multiplied through the head.
+2. `chunked_cross_entropy` runs the head over `chunk` rows at a time, for only as many chunks as the fullest shard
+   needs (a `while` loop with a data-dependent trip count: no recompilation as answer lengths vary). Each chunk's
+   gradient w.r.t. the hidden rows and the head weights is computed right there from `softmax - onehot`, so
+   `[rows, V]` logits never exist for more than one chunk and the backward pass only scales the stored gradients
+   (the "fused linear cross-entropy" of Liger / vocab tiling in MaxText).
+
+Einsum letters: G batch shards, N rows per shard, C rows per chunk, H hidden, V vocabulary.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+LogitsFn = Callable[[Any, jax.Array], jax.Array]  # (head params, hidden [G, C, H]) -> logits [G, C, V]
+
+
+def supervised_rows(
+    hidden: jax.Array, loss_mask: jax.Array, targets: jax.Array, groups: int, chunk: int
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Each group's supervised positions first, in order, then zero-weight padding.
+
+    hidden [B, T, H], loss_mask [B, T], targets [B, T] -> hidden [G, N, H], targets [G, N], weights [G, N],
+    counts [G] (supervised rows per group). Group g holds sequences g·B/G ... (g+1)·B/G - 1, i.e. one batch shard;
+    N = (B/G)·T rounded up to a multiple of `chunk`.
+    """
+    b, t, h = hidden.shape
+    if b % groups:
+        raise ValueError(f"batch {b} is not divisible into {groups} shard groups")
+    n = -(-(b // groups) * t // chunk) * chunk
+    mask = loss_mask.reshape(groups, -1)  # [G, (B/G)·T]
+    idx = jax.vmap(lambda m: jnp.nonzero(m > 0, size=n, fill_value=0)[0])(mask)  # [G, N]
+    counts = jnp.sum(mask > 0, axis=1)  # [G]
+    valid = jnp.arange(n)[None, :] < counts[:, None]
+    rows = jnp.take_along_axis(hidden.reshape(groups, -1, h), idx[..., None], axis=1)
+    rows = jnp.where(valid[..., None], rows, 0)
+    tgt = jnp.take_along_axis(targets.reshape(groups, -1), idx, axis=1)
+    w = jnp.where(valid, jnp.take_along_axis(mask, idx, axis=1), 0).astype(jnp.float32)
+    return rows, tgt, w, counts.astype(jnp.int32)
+
+
+def _chunk_loop(
+    logits_fn: LogitsFn,
+    chunk: int,
+    head: Any,
+    rows: jax.Array,
+    targets: jax.Array,
+    weights: jax.Array,
+    counts: jax.Array,
+    grad_head: bool,
+    grad_rows: bool,
+):
+    """Sums of weighted cross-entropy and of weighted correct argmax over the used chunks; with `grad_*`, also the
+    gradients of the cross-entropy sum w.r.t. `head` and `rows` (None otherwise)."""
+    n = rows.shape[1]
+    num_chunks = (jnp.max(counts, initial=0) + chunk - 1) // chunk  # data-dependent; padding-only chunks are skipped
+    zero = jnp.zeros((), jnp.float32)
+    d_head = jax.tree.map(jnp.zeros_like, head) if grad_head else None
+    d_rows = jnp.zeros_like(rows) if grad_rows else None
+
+    def body(i, carry):
+        ce_sum, correct_sum, d_head, d_rows = carry
+        start = i * chunk
+        h_c = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1)  # [G, C, H]
+        t_c = jax.lax.dynamic_slice_in_dim(targets, start, chunk, axis=1)  # [G, C]
+        w_c = jax.lax.dynamic_slice_in_dim(weights, start, chunk, axis=1)  # [G, C]
+        logits, vjp = jax.vjp(logits_fn, head, h_c)
+        logits32 = logits.astype(jnp.float32)  # CE in fp32 even under bf16 compute
+        # One exp pass serves the log-sum-exp and the softmax; "correct" compares with the max the lse needs anyway
+        # (an argmax would be one more pass over [G, C, V]).
+        top = jnp.max(logits32, axis=-1, keepdims=True)
+        exp = jnp.exp(logits32 - top)
+        total = jnp.sum(exp, axis=-1, keepdims=True)
+        target_logit = jnp.take_along_axis(logits32, t_c[..., None], axis=-1)[..., 0]
+        ce_sum = ce_sum + jnp.sum((top[..., 0] + jnp.log(total[..., 0]) - target_logit) * w_c)
+        correct_sum = correct_sum + jnp.sum((target_logit >= top[..., 0]) * w_c)
+        if grad_head or grad_rows:
+            # d CE / d logits = softmax - onehot(target), per row times its weight.
+            d_logits = exp * (w_c[..., None] / total)
+            g, c = jnp.meshgrid(jnp.arange(t_c.shape[0]), jnp.arange(chunk), indexing="ij")
+            d_logits = d_logits.at[g, c, t_c].add(-w_c)
+            g_head, g_rows = vjp(d_logits.astype(logits.dtype))
+            if grad_head:
+                d_head = jax.tree.map(jnp.add, d_head, g_head)
+            if grad_rows:
+                d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), start, axis=1)
+        return ce_sum, correct_sum, d_head, d_rows
+
+    if n % chunk:
+        raise ValueError(f"{n} rows per shard group are not a multiple of the chunk {chunk}")
+    return jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def chunked_cross_entropy(
+    logits_fn: LogitsFn,
+    chunk: int,
+    head: Any,
+    rows: jax.Array,
+    targets: jax.Array,
+    weights: jax.Array,
+    counts: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """(sum of `weights · CE(logits_fn(head, rows), targets)`, sum of `weights · [target has the largest logit]`).
+
+    rows [G, N, H] with each group's `counts[g]` used rows first (`supervised_rows`), targets / weights [G, N].
+    Differentiable w.r.t. `head` and `rows` (the correct count has zero gradient).
+    """
+    ce_sum, correct_sum, _, _ = _chunk_loop(logits_fn, chunk, head, rows, targets, weights, counts, False, False)
+    return ce_sum, correct_sum
+
+
+def _forward(logits_fn, chunk, head, rows, targets, weights, counts):
+    # symbolic_zeros: each argument leaf arrives as CustomVJPPrimal(value, perturbed); unperturbed gradients are skipped
+    is_primal = lambda x: isinstance(x, jax.custom_derivatives.CustomVJPPrimal)
+    head_value = jax.tree.map(lambda p: p.value, head, is_leaf=is_primal)
+    grad_head = any(p.perturbed for p in jax.tree.leaves(head, is_leaf=is_primal))
+    ce_sum, correct_sum, d_head, d_rows = _chunk_loop(
+        logits_fn, chunk, head_value, rows.value, targets.value, weights.value, counts.value, grad_head, rows.perturbed
+    )
+    return (ce_sum, correct_sum), (d_head, d_rows, head_value)
+
+
+def _backward(logits_fn, chunk, residuals, cotangents):
+    d_head, d_rows, head = residuals
+    g = cotangents[0]  # the correct count is piecewise constant
+    if isinstance(g, jax.custom_derivatives.SymbolicZero):
+        g = jnp.zeros((), jnp.float32)
+    head_ct = jax.tree.map(jnp.zeros_like, head) if d_head is None else jax.tree.map(lambda d: d * g, d_head)
+    rows_ct = None if d_rows is None else d_rows * g
+    return head_ct, rows_ct, None, None, None
+
+
+chunked_cross_entropy.defvjp(_forward, _backward, symbolic_zeros=True)

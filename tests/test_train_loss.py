@@ -1,0 +1,94 @@
+"""The chunked answer-only cross-entropy against a plain full-logits reference: values, gradients, skipped padding."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sp_jax.train import loss
+
+B, T, H, V = 4, 10, 8, 50
+
+
+def logits_fn(head, h):  # [G, C, H] -> [G, C, V]
+    return jnp.einsum("gch,vh->gcv", h, head["w"])
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    r = np.random.default_rng(0)
+    hidden = jnp.asarray(r.normal(size=(B, T, H)), jnp.float32)
+    w = jnp.asarray(r.normal(size=(V, H)), jnp.float32)
+    mask = np.zeros((B, T), np.float32)
+    mask[0, 5:9] = 1  # uneven answers; row 2 has none, row 1 a fractional weight
+    mask[1, 2:3] = 0.5
+    mask[3, 1:10] = 1
+    targets = jnp.asarray(r.integers(0, V, (B, T)), jnp.int32)
+    return hidden, w, jnp.asarray(mask), targets
+
+
+def reference(w, hidden, mask, targets):
+    logits = jnp.einsum("bth,vh->btv", hidden, w)
+    ce = jax.nn.logsumexp(logits, -1) - jnp.take_along_axis(logits, targets[..., None], -1)[..., 0]
+    correct = jnp.argmax(logits, -1) == targets
+    return jnp.sum(ce * mask), jnp.sum(correct * mask)
+
+
+def chunked(w, hidden, mask, targets, groups, chunk):
+    rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups, chunk)
+    return loss.chunked_cross_entropy(logits_fn, chunk, {"w": w}, rows, t, weights, counts)
+
+
+def test_supervised_rows_gathers_each_group_in_order(inputs):
+    hidden, _, mask, targets = inputs
+    rows, t, w, counts = loss.supervised_rows(hidden, mask, targets, groups=2, chunk=4)
+    assert rows.shape == (2, 20, H) and counts.tolist() == [5, 9]  # (B/G)·T = 20 rows, a multiple of 4
+    for g in range(2):
+        m = np.asarray(mask[2 * g : 2 * g + 2]).reshape(-1)
+        (idx,) = np.nonzero(m)
+        np.testing.assert_array_equal(rows[g, : len(idx)], np.asarray(hidden[2 * g : 2 * g + 2]).reshape(-1, H)[idx])
+        np.testing.assert_array_equal(t[g, : len(idx)], np.asarray(targets[2 * g : 2 * g + 2]).reshape(-1)[idx])
+        np.testing.assert_array_equal(w[g], np.pad(m[idx], (0, 20 - len(idx))))
+        assert not np.any(rows[g, len(idx) :])
+    with pytest.raises(ValueError, match="batch 4 is not divisible into 3"):
+        loss.supervised_rows(hidden, mask, targets, groups=3, chunk=4)
+
+
+@pytest.mark.parametrize("groups, chunk", [(1, 64), (1, 4), (2, 3), (4, 2)])
+def test_value_and_gradients_match_full_logits(inputs, groups, chunk):
+    hidden, w, mask, targets = inputs
+    ce_ref, correct_ref = reference(w, hidden, mask, targets)
+    ce, correct = jax.jit(chunked, static_argnums=(4, 5))(w, hidden, mask, targets, groups, chunk)
+    assert float(ce) == pytest.approx(float(ce_ref), rel=1e-6)
+    assert float(correct) == float(correct_ref)
+    g_ref = jax.grad(lambda *a: reference(*a, mask, targets)[0], argnums=(0, 1))(w, hidden)
+    g = jax.jit(jax.grad(lambda *a: chunked(*a, mask, targets, groups, chunk)[0], argnums=(0, 1)))(w, hidden)
+    for a, b in zip(g, g_ref, strict=True):
+        np.testing.assert_allclose(a, b, atol=2e-6)
+
+
+def test_frozen_head_gets_a_zero_gradient_and_rows_still_flow(inputs):
+    hidden, w, mask, targets = inputs
+    g_rows = jax.grad(lambda h: 3.0 * chunked(w, h, mask, targets, 2, 4)[0])(hidden)
+    g_ref = jax.grad(lambda h: 3.0 * reference(w, h, mask, targets)[0])(hidden)
+    np.testing.assert_allclose(g_rows, g_ref, atol=2e-6)
+    g_head = jax.grad(lambda w_: chunked(w_, jax.lax.stop_gradient(hidden), mask, targets, 2, 4)[0])(w)
+    np.testing.assert_allclose(g_head, jax.grad(lambda w_: reference(w_, hidden, mask, targets)[0])(w), atol=2e-6)
+
+
+def test_chunks_holding_only_padding_are_never_computed(inputs):
+    hidden, w, mask, targets = inputs
+    rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups=1, chunk=4)
+    assert int(counts[0]) == 14  # 4 chunks used out of 10
+    poisoned = rows.at[:, 16:].set(jnp.nan)  # a computed chunk would turn the sums (and gradients) into NaN
+    ce, _ = loss.chunked_cross_entropy(logits_fn, 4, {"w": w}, poisoned, t, weights, counts)
+    assert float(ce) == pytest.approx(float(reference(w, hidden, mask, targets)[0]), rel=1e-6)
+    g = jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 4, {"w": w}, r, t, weights, counts)[0])(poisoned)
+    assert np.isfinite(np.asarray(g)).all() and not np.any(g[:, 14:])
+
+
+def test_no_supervised_token_gives_zero(inputs):
+    hidden, w, _, targets = inputs
+    zeros = jnp.zeros((B, T))
+    assert float(chunked(w, hidden, zeros, targets, 2, 4)[0]) == 0.0
+    assert not np.any(jax.grad(lambda h: chunked(w, h, zeros, targets, 2, 4)[0])(hidden))
