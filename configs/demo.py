@@ -33,7 +33,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Synthetic answers reach 66 supervised tokens (4 points + <|im_end|>); 48 stopped training at the first such row.
     c.data.update(seq_len=176, max_answer_tokens=80, image_size=128)
     c.optim.update(lr=2e-3, warmup_frac=0.05, clip_norm=1.0, weight_decay=0.0)
-    # Stage 1 moves the loss little while the LM is a frozen random init, so the time budget goes to stage 2.
+    # Stage 1 moves the loss little while the LM is a frozen random init, so the time budget goes to stage 2. Its 10x
+    # lr is the paper's multiplier on a fine-tuning lr (~1e-5); on this from-scratch 2e-3 it blew the depth tower's
+    # features up from rms 0.7 to 88, so the demo's stage 1 trains the tower at the base lr.
+    c.stage1.groups = (("depth_visual/.*", {"lr_mult": 1.0, "name": "depth_tower"}), ("(?!depth_visual/).*", None))
     c.stage1.update(num_steps=-1, epochs=0.25)
     c.stage2.update(num_steps=-1, epochs=2.25)
     c.train.update(batch_size=8, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=0)

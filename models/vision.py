@@ -30,8 +30,13 @@ _ACTIVATIONS = {
 }
 
 
+# HF initializer_range: transformers' `_init_weights` draws every vision Linear / Conv3d from N(0, 0.02) too, so a model
+# trained from scratch starts where HF's would (lecun_normal gave features ~30x the 0.02-scale text embeddings).
+_INIT = nn.initializers.normal(0.02)
+
+
 def _dense_init(names: tuple[str, ...]) -> Any:
-    return nn.with_logical_partitioning(nn.initializers.lecun_normal(), names)
+    return nn.with_logical_partitioning(_INIT, names)
 
 
 def _bias_init(names: tuple[str, ...]) -> Any:
@@ -54,7 +59,7 @@ class _Attention(nn.Module):
             (c.hidden_size, 3, c.num_heads, c.head_dim),
             ("vit_embed", "vit_qkv", "vit_heads", "vit_head_dim"),
             bias_axes=("vit_qkv", "vit_heads", "vit_head_dim"),
-            kernel_init=nn.initializers.lecun_normal(in_axis=0, out_axis=(1, 2, 3)),
+            kernel_init=_INIT,
             dtype=self.dtype,
             param_dtype=self.param_dtype,
             name="qkv",
@@ -68,7 +73,7 @@ class _Attention(nn.Module):
             (c.num_heads, c.head_dim, c.hidden_size),
             ("vit_heads", "vit_head_dim", "vit_embed"),
             bias_axes=("vit_embed",),
-            kernel_init=nn.initializers.lecun_normal(in_axis=(0, 1), out_axis=2),
+            kernel_init=_INIT,
             dtype=self.dtype,
             param_dtype=self.param_dtype,
             name="proj",
