@@ -1,6 +1,6 @@
-"""The CPU main job: a small SpatialPoint whose two stages and evaluation on a few hundred synthetic samples fit in
-about 15 minutes on 2 cores. The vocabulary stays Qwen's (151936 rows) because real token ids are used; logits are
-computed only at answer positions, so the wide vocabulary costs little beyond the embedding's optimiser state."""
+"""The CPU main job: a small SpatialPoint whose two stages (740 steps of 8 samples) and evaluation on 300 bench queries
+fit in about 20 minutes on 2 cores. The vocabulary stays Qwen's (151936 rows) because real token ids are used; logits
+are computed only at answer positions, in chunks, and the LM head is still about half of each step."""
 
 from __future__ import annotations
 
@@ -37,7 +37,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # lr is the paper's multiplier on a fine-tuning lr (~1e-5); on this from-scratch 2e-3 it blew the depth tower's
     # features up from rms 0.7 to 88, so the demo's stage 1 trains the tower at the base lr.
     c.stage1.groups = (("depth_visual/.*", {"lr_mult": 1.0, "name": "depth_tower"}), ("(?!depth_visual/).*", None))
-    c.stage1.update(num_steps=-1, epochs=0.25)
-    c.stage2.update(num_steps=-1, epochs=2.25)
+    # Step counts, not epochs: the demo's budget is wall time (about 1 s per step of 8 on 2 cores) whatever --scenes is.
+    c.stage1.update(num_steps=40)
+    c.stage2.update(num_steps=700)
     c.train.update(batch_size=8, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=0)
     return common.apply_variants(c, arg)

@@ -40,6 +40,7 @@ from sp_jax.eval import bench as bench_lib
 from sp_jax.eval import metrics as metrics_lib
 from sp_jax.eval import report as report_lib
 from sp_jax.eval.bench import Query
+from sp_jax.eval.grounding import summary as grounding_summary
 from sp_jax.train.cli import apply_overrides, load_config_file
 
 # (section, key path, label, higher is better): the numbers the trained model must beat the baseline on.
@@ -63,8 +64,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", type=Path, default=Path("sp_jax_demo"), help="output folder (default ./sp_jax_demo)")
     p.add_argument("--config", default=None, help="config file[:variants] (default: the bundled configs/demo.py)")
     p.add_argument("--compare", action="store_true", help="also train the RGB-only twin and report both")
-    p.add_argument("--scenes", type=int, default=130, help="synthetic scenes in all (train + bench)")
-    p.add_argument("--bench-scenes", type=int, default=10, help="scenes held out as the bench")
+    p.add_argument("--scenes", type=int, default=530, help="synthetic scenes in all (train + bench)")
+    # 30 scenes = 300 queries: with 10 (100 queries) a baseline metric could rest on a single point.
+    p.add_argument("--bench-scenes", type=int, default=30, help="scenes held out as the bench")
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--eval-batch-size", type=int, default=8)
     p.add_argument("--examples", type=int, default=2, help="drawn bench queries per category in the report")
@@ -150,6 +152,26 @@ def evaluate_variant(config: ml_collections.ConfigDict, params: Any, step: int, 
     print(f"== {vdir.name}: evaluating step {step} on {bench}", flush=True)
     run_lib.run(bench, generate_fn, vdir / "eval", batch_size=args.eval_batch_size)
     marker.write_text(json.dumps({"step": step}) + "\n")
+
+
+def image_dependence_of(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, bench: Path) -> dict:
+    """`sp_jax.eval.grounding.image_dependence` on the bench (cached per step in `vdir/eval/image_dependence.json`)."""
+    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
+    from sp_jax.eval import grounding  # noqa: PLC0415
+    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
+
+    path = vdir / "eval" / "image_dependence.json"
+    if path.exists() and (done := json.loads(path.read_text())).get("step") == step:
+        return done["result"]
+    size = config.data.image_size
+    result = grounding.image_dependence(
+        model_config_from(config),
+        params,
+        bench_lib.load_bench(bench),
+        ProcessorConfig(image_size=(size, size), max_length=config.data.seq_len),
+    )
+    path.write_text(json.dumps({"step": step, "result": result}) + "\n")
+    return result
 
 
 def baseline_text(q: Query) -> str:
@@ -317,6 +339,7 @@ def write_report(
     workdir: Path,
     config: ml_collections.ConfigDict,
     scores: dict[str, metrics_lib.Scores],
+    dependence: dict[str, dict[str, float]],
     timings: dict[str, float],
     args: argparse.Namespace,
 ) -> dict[str, Any]:
@@ -353,14 +376,30 @@ def write_report(
             side_by_side({n: metrics[n] for n in variants}),
             "",
         ]
-    lines += ["## Loss curves\n", "![loss](figures/loss.png)\n"]
+    lines += [
+        "## Does the model use the image?\n",
+        "Teacher-forced cross-entropy of the bench's reference answers (the training loss), with each query's own "
+        "image and depth vs those of a query on another scene. A model that reads the image does better with its own; "
+        "one that learned only the answer format and the data set's priors does equally well with either (gap ≈ 0).\n",
+        *[f"- {n}: {grounding_summary(r)}" for n, r in dependence.items()],
+        "",
+        "## Loss curves\n",
+        "![loss](figures/loss.png)\n",
+    ]
     for n, s in scores.items():
         link = f" (full per-variant report: [{n}/eval/report.md]({n}/eval/report.md))" if n != "baseline" else ""
         lines += [f"## Metrics: {n}{link}\n", report_lib.format_tables(s.metrics)]
     lines += ["## Predictions on bench images (green: correct, red: wrong; blue: target; yellow: anchors)"]
     lines += draw_examples(scores, fig_dir, args.examples)
     (workdir / "report.md").write_text("\n".join(lines) + "\n")
-    out = {"metrics": metrics, "headline": heads, "timings_s": timings, "cpus": os.cpu_count(), "load_avg": load}
+    out = {
+        "metrics": metrics,
+        "headline": heads,
+        "image_dependence": dependence,
+        "timings_s": timings,
+        "cpus": os.cpu_count(),
+        "load_avg": load,
+    }
     (workdir / "metrics.json").write_text(json.dumps(out, indent=2) + "\n")
     return out
 
@@ -396,6 +435,7 @@ def main(argv: list[str]) -> int:
     workdir = args.workdir.absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
+    dependence: dict[str, dict[str, float]] = {}
     start = t = time.perf_counter()
     data_dir = build_data(args, config.data.image_size, workdir / "data")
     bench = workdir / "data" / "bench.jsonl"
@@ -409,6 +449,7 @@ def main(argv: list[str]) -> int:
             return 143  # 128 + SIGTERM, as if the signal had ended the process
         timings[f"{name} train"], t = time.perf_counter() - t, time.perf_counter()
         evaluate_variant(c, params, step, workdir / name, bench, args)
+        dependence[name] = image_dependence_of(c, params, step, workdir / name, bench)
         timings[f"{name} eval"], t = time.perf_counter() - t, time.perf_counter()
     queries = bench_lib.load_bench(bench)
     base_dir = workdir / "baseline"
@@ -418,9 +459,11 @@ def main(argv: list[str]) -> int:
     scores["baseline"] = score_dir(queries, base_dir / "predictions.jsonl")
     report_lib.write_report(scores["baseline"], base_dir)
     timings["total"] = time.perf_counter() - start
-    out = write_report(workdir, config, scores, timings, args)
+    out = write_report(workdir, config, scores, dependence, timings, args)
     print(f"report: {workdir / 'report.md'}")
     for n, hs in out["headline"].items():
         for label, h in hs.items():
             print(f"{n:>9} {label:<28} {_f(h['model'])} vs baseline {_f(h['baseline'])}  better: {h['better']}")
+    for n, r in dependence.items():
+        print(f"{n:>9} image dependence: {grounding_summary(r)}")
     return 0

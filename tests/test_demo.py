@@ -20,7 +20,7 @@ from sp_jax.eval import bench as bench_lib
 REPO = Path(__file__).resolve().parents[1]
 TINY = [
     "--config", str(REPO / "configs" / "mini.py"),
-    "--scenes", "4", "--bench-scenes", "1", "--examples", "1",
+    "--scenes", "5", "--bench-scenes", "2", "--examples", "1",
     "--config.stage1.num_steps=2", "--config.stage2.num_steps=2", "--config.train.batch_size=2",
     "--config.data.image_size=64", "--config.data.seq_len=192", "--config.data.max_answer_tokens=64",
 ]  # fmt: skip
@@ -48,7 +48,8 @@ def test_demo_end_to_end_and_resume(tmp_path):
     first = _run_demo(tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
     report = (tmp_path / "report.md").read_text()
-    for section in ("## Headline", "## Loss curves", "## Metrics: depth", "## Metrics: baseline", "## Predictions"):
+    sections = ("## Headline", "## Does the model use the image?", "## Loss curves", "## Metrics: depth")
+    for section in (*sections, "## Metrics: baseline", "## Predictions"):
         assert section in report
     with Image.open(tmp_path / "figures" / "loss.png") as img:
         assert img.size == (720, 400)
@@ -58,6 +59,9 @@ def test_demo_end_to_end_and_resume(tmp_path):
     out = json.loads((tmp_path / "metrics.json").read_text())
     assert set(out["metrics"]) == {"depth", "baseline"}
     assert all(math.isfinite(x) for x in _numbers(out))
+    dependence = out["image_dependence"]["depth"]
+    assert dependence["gap"] == pytest.approx(dependence["other_ce"] - dependence["own_ce"])
+    assert f"gap {dependence['gap']:+.4f}" in report
     base = out["metrics"]["baseline"]
     # The baseline answers every query with one point that has a Z, so these are always defined.
     assert base["touchable"]["n_no_point"] == 0 and base["air"]["n_no_point"] == 0

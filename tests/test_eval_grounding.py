@@ -1,0 +1,61 @@
+"""The image-dependence diagnostic: pairing with another image, and a gap of exactly 0 for a model blind to images."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from sp_jax import sharding
+from sp_jax.configs import mini
+from sp_jax.configs.common import model_config_from
+from sp_jax.data_engine import cli as data_cli
+from sp_jax.eval import bench as bench_lib
+from sp_jax.eval import grounding
+from sp_jax.input_pipeline.processor import ProcessorConfig
+from sp_jax.models import model as model_lib
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grounding")
+    args = ["synth", "--out", str(out), "--scenes", "3", "--bench-scenes", "2", "--size", f"{SIZE},{SIZE}"]
+    assert data_cli.main(args) == 0
+    return bench_lib.load_bench(out / "bench.jsonl")
+
+
+@pytest.fixture(scope="module")
+def model():
+    cfg = model_config_from(mini.get_config())
+    params = jax.jit(lambda r: sharding.unbox(model_lib.init_params(cfg, r)))(jax.random.key(0))
+    return cfg, jax.tree.map(np.asarray, params)
+
+
+def test_other_image_index_picks_another_image(bench):
+    others = grounding.other_image_index(bench)
+    assert all(bench[j].image != q.image for q, j in zip(bench, others, strict=True))
+    with pytest.raises(ValueError, match="at least two images"):
+        grounding.other_image_index([q for q in bench if q.image == bench[0].image])
+
+
+def _blind(params):
+    """Zero the last layer of every merger of both towers: image features are 0 whatever the pixels."""
+    out = jax.tree.map(np.array, params)
+    for tower in ("visual", "depth_visual"):
+        for merger in ("merger", "deepstack_mergers"):
+            for leaf in ("kernel", "bias"):
+                out[tower][merger]["fc2"][leaf][...] = 0
+    return out
+
+
+def test_gap_is_zero_for_a_blind_model_and_not_for_a_seeing_one(bench, model):
+    cfg, params = model
+    proc = ProcessorConfig(image_size=(SIZE, SIZE), max_length=192)
+    seeing = grounding.image_dependence(cfg, params, bench, proc, batch_size=4)
+    blind = grounding.image_dependence(cfg, _blind(params), bench, proc, batch_size=4)
+    assert blind["gap"] == 0.0 and blind["own_ce"] == blind["other_ce"]
+    assert seeing["gap"] != 0.0 and np.isfinite([seeing["own_ce"], seeing["other_ce"]]).all()
+    assert seeing["tokens"] == blind["tokens"] > 0 and seeing["queries"] == len(bench)
+    assert "gap +0.0000" in grounding.summary(blind)
