@@ -351,10 +351,8 @@ def write_report(
     curves = {k: v for n in variants for k, v in loss_curves(workdir / n).items()}
     plot_lines(curves, fig_dir / "loss.png", "training loss (log scale); stage 2 continues after stage 1")
     load = os.getloadavg()
-    beaten = all(h["better"] for hs in heads.values() for h in hs.values())
-    verdict = (
-        "All headline metrics beat the baseline." if beaten else "**Not every headline metric beats the baseline**."
-    )
+    wins = {n: sum(h["better"] for h in hs.values()) for n, hs in heads.items()}
+    verdict = "; ".join(f"{n} beats the baseline on {k} of {len(HEADLINE)} headline metrics" for n, k in wins.items())
     lines = [
         "# sp-jax demo report\n",
         f"Config `{args.config or default_config_path()}`; data: {args.scenes} synthetic scenes "
@@ -368,7 +366,7 @@ def write_report(
         "Baseline: every answer is the image centre `(500, 500)` at the median valid depth of the query's input "
         "depth, scored by the same scorer. `vs baseline`: absolute change (relative change).\n",
         headline_table(heads),
-        "\n" + verdict + "\n",
+        "\n" + verdict[0].upper() + verdict[1:] + ".\n",
     ]
     if len(variants) == 2:
         lines += [

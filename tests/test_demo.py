@@ -61,7 +61,7 @@ def test_demo_end_to_end_and_resume(tmp_path):
     assert all(math.isfinite(x) for x in _numbers(out))
     dependence = out["image_dependence"]["depth"]
     assert dependence["gap"] == pytest.approx(dependence["other_ce"] - dependence["own_ce"])
-    assert f"gap {dependence['gap']:+.4f}" in report
+    assert f"gap {dependence['gap']:+.5f}" in report
     base = out["metrics"]["baseline"]
     # The baseline answers every query with one point that has a Z, so these are always defined.
     assert base["touchable"]["n_no_point"] == 0 and base["air"]["n_no_point"] == 0

@@ -58,4 +58,4 @@ def test_gap_is_zero_for_a_blind_model_and_not_for_a_seeing_one(bench, model):
     assert blind["gap"] == 0.0 and blind["own_ce"] == blind["other_ce"]
     assert seeing["gap"] != 0.0 and np.isfinite([seeing["own_ce"], seeing["other_ce"]]).all()
     assert seeing["tokens"] == blind["tokens"] > 0 and seeing["queries"] == len(bench)
-    assert "gap +0.0000" in grounding.summary(blind)
+    assert "gap +0.00000" in grounding.summary(blind)

@@ -1,6 +1,5 @@
 """Vision tower and its host-side layout against HF transformers' `Qwen3VLVisionModel` (tiny, fully random)."""
 
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp

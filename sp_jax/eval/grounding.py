@@ -80,5 +80,5 @@ def summary(result: dict[str, float]) -> str:
     """One line for a report."""
     return (
         f"answer CE {result['own_ce']:.4f} nats/token with each query's own image, {result['other_ce']:.4f} with "
-        f"another scene's: gap {result['gap']:+.4f} over {result['tokens']:.0f} tokens"
+        f"another scene's: gap {result['gap']:+.5f} over {result['tokens']:.0f} tokens"
     )
