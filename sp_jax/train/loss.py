@@ -61,7 +61,7 @@ def _chunk_loop(
     grad_head: bool,
     grad_rows: bool,
 ):
-    """Sums of weighted cross-entropy and of weighted correct argmax over the used chunks; with `grad_*`, also the
+    """Sums of weighted cross-entropy and of weighted correct tokens over the used chunks; with `grad_*`, also the
     gradients of the cross-entropy sum w.r.t. `head` and `rows` (None otherwise)."""
     n = rows.shape[1]
     num_chunks = (jnp.max(counts, initial=0) + chunk - 1) // chunk  # data-dependent; padding-only chunks are skipped
@@ -75,7 +75,10 @@ def _chunk_loop(
         h_c = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1)  # [G, C, H]
         t_c = jax.lax.dynamic_slice_in_dim(targets, start, chunk, axis=1)  # [G, C]
         w_c = jax.lax.dynamic_slice_in_dim(weights, start, chunk, axis=1)  # [G, C]
-        logits, vjp = jax.vjp(logits_fn, head, h_c)
+        if grad_head or grad_rows:
+            logits, vjp = jax.vjp(logits_fn, head, h_c)
+        else:
+            logits = logits_fn(head, h_c)
         logits32 = logits.astype(jnp.float32)  # CE in fp32 even under bf16 compute
         # One exp pass serves the log-sum-exp and the softmax; "correct" compares with the max the lse needs anyway
         # (an argmax would be one more pass over [G, C, V]).
