@@ -135,40 +135,47 @@ def evaluate_variant(config: ml_collections.ConfigDict, params: Any, step: int, 
     from sp_jax.eval import run as run_lib  # noqa: PLC0415
     from sp_jax.generate import SamplingConfig  # noqa: PLC0415
     from sp_jax.hf import checkpoint  # noqa: PLC0415
-    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
 
     marker = vdir / "eval" / "done.json"
     if marker.exists() and json.loads(marker.read_text()).get("step") == step:
         print(f"== {vdir.name}: reusing the evaluation of step {step}")
         return
     model_dir = checkpoint.save_sp_jax_folder(model_config_from(config), params, vdir / "model")
-    size = config.data.image_size
     generate_fn = run_lib.model_generate_fn(
         model_dir,
         SamplingConfig(),  # greedy
         max_new_tokens=config.data.max_answer_tokens,
-        processor_config=ProcessorConfig(image_size=(size, size), max_length=config.data.seq_len),
+        processor_config=processor_config(config),
     )
     print(f"== {vdir.name}: evaluating step {step} on {bench}", flush=True)
     run_lib.run(bench, generate_fn, vdir / "eval", batch_size=args.eval_batch_size)
     marker.write_text(json.dumps({"step": step}) + "\n")
 
 
-def image_dependence_of(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, bench: Path) -> dict:
+def processor_config(config: ml_collections.ConfigDict) -> Any:
+    """The bench images at the training size and length (the synthetic data is rendered at it: nothing is resized)."""
+    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
+
+    size = config.data.image_size
+    return ProcessorConfig(image_size=(size, size), max_length=config.data.seq_len)
+
+
+def image_dependence_of(
+    config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, queries: Sequence[Query]
+) -> dict:
     """`sp_jax.eval.grounding.image_dependence` on the bench (cached per step in `vdir/eval/image_dependence.json`)."""
     from sp_jax.configs.common import model_config_from  # noqa: PLC0415
     from sp_jax.eval import grounding  # noqa: PLC0415
-    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
 
     path = vdir / "eval" / "image_dependence.json"
     if path.exists() and (done := json.loads(path.read_text())).get("step") == step:
         return done["result"]
-    size = config.data.image_size
     result = grounding.image_dependence(
         model_config_from(config),
         params,
-        bench_lib.load_bench(bench),
-        ProcessorConfig(image_size=(size, size), max_length=config.data.seq_len),
+        queries,
+        processor_config(config),
+        logits_chunk=config.train.logits_chunk,
     )
     path.write_text(json.dumps({"step": step, "result": result}) + "\n")
     return result
@@ -352,7 +359,7 @@ def write_report(
     plot_lines(curves, fig_dir / "loss.png", "training loss (log scale); stage 2 continues after stage 1")
     load = os.getloadavg()
     wins = {n: sum(h["better"] for h in hs.values()) for n, hs in heads.items()}
-    verdict = "; ".join(f"{n} beats the baseline on {k} of {len(HEADLINE)} headline metrics" for n, k in wins.items())
+    verdict = "; ".join(f"{n}: {k} of {len(HEADLINE)} headline metrics beat the baseline" for n, k in wins.items())
     lines = [
         "# sp-jax demo report\n",
         f"Config `{args.config or default_config_path()}`; data: {args.scenes} synthetic scenes "
@@ -366,7 +373,7 @@ def write_report(
         "Baseline: every answer is the image centre `(500, 500)` at the median valid depth of the query's input "
         "depth, scored by the same scorer. `vs baseline`: absolute change (relative change).\n",
         headline_table(heads),
-        "\n" + verdict[0].upper() + verdict[1:] + ".\n",
+        "\n" + verdict + ".\n",
     ]
     if len(variants) == 2:
         lines += [
@@ -437,6 +444,7 @@ def main(argv: list[str]) -> int:
     start = t = time.perf_counter()
     data_dir = build_data(args, config.data.image_size, workdir / "data")
     bench = workdir / "data" / "bench.jsonl"
+    queries = bench_lib.load_bench(bench)
     timings["data"], t = time.perf_counter() - t, time.perf_counter()
     for name, c in configs.items():
         c.data.path = str(data_dir)
@@ -447,9 +455,8 @@ def main(argv: list[str]) -> int:
             return 143  # 128 + SIGTERM, as if the signal had ended the process
         timings[f"{name} train"], t = time.perf_counter() - t, time.perf_counter()
         evaluate_variant(c, params, step, workdir / name, bench, args)
-        dependence[name] = image_dependence_of(c, params, step, workdir / name, bench)
+        dependence[name] = image_dependence_of(c, params, step, workdir / name, queries)
         timings[f"{name} eval"], t = time.perf_counter() - t, time.perf_counter()
-    queries = bench_lib.load_bench(bench)
     base_dir = workdir / "baseline"
     base_dir.mkdir(exist_ok=True)
     bench_lib.write_jsonl(base_dir / "predictions.jsonl", ({"id": q.id, "text": baseline_text(q)} for q in queries))

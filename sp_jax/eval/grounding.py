@@ -29,7 +29,12 @@ def other_image_index(queries: Sequence[Query]) -> list[int]:
 
 
 def image_dependence(
-    model_config: Any, params: Any, queries: Sequence[Query], processor_config: Any, batch_size: int = 8
+    model_config: Any,
+    params: Any,
+    queries: Sequence[Query],
+    processor_config: Any,
+    batch_size: int = 8,
+    logits_chunk: int = 64,
 ) -> dict[str, float]:
     """Mean answer-token cross-entropy (nats) with own vs other images, their gap (other - own) and the token count.
 
@@ -46,16 +51,16 @@ def image_dependence(
         raise ValueError("processor_config.image_size: image dependence needs one fixed image size")
     processor = processor_lib.Processor(model_config, processor_config)
     fns = build_model(model_config).fns
-    sums = jax.jit(lambda p, b: loss_sums(fns, p, b, groups=1, chunk=32))
+    sums = jax.jit(lambda p, b: loss_sums(fns, p, b, groups=1, chunk=logits_chunk))
     h, w = processor_config.image_size
     patches = (h // model_config.vision.patch_size) * (w // model_config.vision.patch_size)
     depth_on = model_config.depth.enabled
 
     def example(q: Query, image_of: Query) -> dict[str, Any]:
-        own, img = model_input(q), model_input(image_of)
         if q.answer is None:
             raise ValueError(f"bench query {q.id!r}: no reference answer to score the image dependence with")
-        return processor(img.rgb, img.depth_mm if depth_on else None, own.instruction, q.answer, img.intrinsics)
+        img = model_input(image_of)
+        return processor(img.rgb, img.depth_mm if depth_on else None, q.question, q.answer, img.intrinsics)
 
     others = other_image_index(queries)
     totals = {"own": 0.0, "other": 0.0}

@@ -64,6 +64,8 @@ def _chunk_loop(
     """Sums of weighted cross-entropy and of weighted correct tokens over the used chunks; with `grad_*`, also the
     gradients of the cross-entropy sum w.r.t. `head` and `rows` (None otherwise)."""
     n = rows.shape[1]
+    if n % chunk:
+        raise ValueError(f"{n} rows per shard group are not a multiple of the chunk {chunk}")
     num_chunks = (jnp.max(counts, initial=0) + chunk - 1) // chunk  # data-dependent; padding-only chunks are skipped
     zero = jnp.zeros((), jnp.float32)
     d_head = jax.tree.map(jnp.zeros_like, head) if grad_head else None
@@ -100,8 +102,6 @@ def _chunk_loop(
                 d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), start, axis=1)
         return ce_sum, correct_sum, d_head, d_rows
 
-    if n % chunk:
-        raise ValueError(f"{n} rows per shard group are not a multiple of the chunk {chunk}")
     return jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
 
 
