@@ -49,12 +49,14 @@ FNS = st.ModelFns(
 )
 
 
-def micro_batch(seed, b=8, t=16):
+def micro_batch(seed, b=8, t=16, answers=None):
+    """`answers`: supervised tokens per row (default 2, 3, 4, 5, 2, ...)."""
     r = np.random.default_rng(seed)
     ids = r.integers(0, V, (b, t)).astype(np.int32)
     loss_mask = np.zeros((b, t), np.float32)
-    for i in range(b):  # a different answer length per row
-        loss_mask[i, t - 3 - i % 4 : t - 1] = 1
+    answers = [2 + i % 4 for i in range(b)] if answers is None else answers
+    for i, n in enumerate(answers):  # the answer sits at the end, before the last token
+        loss_mask[i, t - 1 - n : t - 1] = 1
     return {
         "input_ids": ids,
         "attention_mask": np.ones((b, t), np.int32),
@@ -98,21 +100,26 @@ def run_steps(mesh, rules, n=3):
     return before, state, history
 
 
+def reference_loss(params, micro_batches) -> float:
+    """The token-weighted mean answer cross-entropy over all micro-batches, from full logits in numpy."""
+    nll_sum = tokens = 0.0
+    for b in micro_batches:
+        logits = np.asarray(MODEL.apply({"params": params}, b, method=lambda mdl, x: mdl.lm_head(mdl(x))), np.float64)
+        top = logits.max(-1, keepdims=True)
+        logp = logits - top - np.log(np.exp(logits - top).sum(-1, keepdims=True))
+        nll = -np.take_along_axis(logp, b["targets"][..., None], -1)[..., 0]
+        nll_sum += (nll * b["loss_mask"]).sum()
+        tokens += b["loss_mask"].sum()
+    return nll_sum / tokens
+
+
 def test_loss_is_answer_only_cross_entropy():
     b = micro_batch(0)
     opt, state, _, _ = setup(sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), common.STAGE2)
     grads_fn = st.accumulated_grads(FNS, opt.trainable, chunk=4)
     _, m = grads_fn(state.params, stack(b))
-    logits = np.asarray(MODEL.apply({"params": state.params}, b, method=lambda mdl, x: mdl.lm_head(mdl(x))))
-    logp = (
-        logits
-        - np.log(np.exp(logits - logits.max(-1, keepdims=True)).sum(-1, keepdims=True))
-        - logits.max(-1)[..., None]
-    )
-    nll = -np.take_along_axis(logp, b["targets"][..., None], -1)[..., 0]
-    mask = b["loss_mask"]
-    assert float(m["loss"]) == pytest.approx((nll * mask).sum() / mask.sum(), rel=1e-5)
-    assert float(m["tokens"]) == mask.sum()
+    assert float(m["loss"]) == pytest.approx(reference_loss(host(state.params), [b]), rel=1e-5)
+    assert float(m["tokens"]) == b["loss_mask"].sum()
 
 
 def test_stage1_moves_only_the_depth_tower():
@@ -136,11 +143,19 @@ def test_stage2_moves_everything():
         assert not np.array_equal(a, b), path
 
 
+# Supervised tokens per row, uneven across rows, micro-batches and batch shards: on the (2, 2, 2) mesh the 4 batch
+# shards of micro-batch 0 hold 1 + 9, 2 + 2, 13 + 1, 5 + 3 tokens, and the two micro-batches 36 and 15 in all. A
+# per-shard or per-micro-batch mean (instead of one token-weighted mean) gives another loss and other gradients.
+UNEVEN = ([1, 9, 2, 2, 13, 1, 5, 3], [1, 1, 4, 1, 2, 1, 1, 4])
+
+
 def test_sharded_step_equals_single_device():
-    batch = stack(micro_batch(0), micro_batch(1))  # grad_accum 2
+    micros = [micro_batch(i, answers=a) for i, a in enumerate(UNEVEN)]
+    batch = stack(*micros)  # grad_accum 2
     results = []
     for mesh in (sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), sharding.make_mesh(2, 2, 2)):
         opt, state, ssh, bsh = setup(mesh, common.STAGE2)
+        initial = host(state.params)
         grads_fn = jax.jit(
             st.accumulated_grads(FNS, opt.trainable, st.batch_shards(bsh), chunk=4), in_shardings=(ssh.params, bsh)
         )
@@ -149,16 +164,18 @@ def test_sharded_step_equals_single_device():
         state, m2 = fn(state, jax.device_put(batch, bsh))
         results.append((host(g), metrics.to_host(m), host(state.params)))
     (g1, m1, p1), (g8, m8, p8) = results
-    assert m1["loss"] == pytest.approx(m8["loss"], abs=1e-5)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), g1, g8)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), p1, p8)
+    assert m1["tokens"] == m8["tokens"] == sum(map(sum, UNEVEN))
+    assert m1["loss"] == pytest.approx(reference_loss(initial, micros), rel=1e-5)  # one mean over all tokens
+    assert m1["loss"] == pytest.approx(m8["loss"], rel=1e-6)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), g1, g8)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), p1, p8)
 
 
 def test_grad_accumulation_equals_one_big_batch():
     mesh = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
     opt, state, _, _ = setup(mesh, common.STAGE2)
     grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, chunk=4))
-    big = micro_batch(5, b=8)
+    big = micro_batch(5, b=8, answers=[13, 9, 11, 12, 1, 2, 1, 1])  # 45 and 5 supervised tokens in the two halves
     # Split the way the pipeline emits micro-batches: positions on axis 1, packed vision patches per sample.
     halves = [
         {
@@ -171,8 +188,10 @@ def test_grad_accumulation_equals_one_big_batch():
     ]
     g1, m1 = grads_fn(state.params, stack(big))
     g2, m2 = grads_fn(state.params, stack(*halves))
+    assert float(m1["tokens"]) == float(m2["tokens"]) == 50
+    assert float(m2["loss"]) == pytest.approx(reference_loss(host(state.params), [big]), rel=1e-5)
     assert float(m1["loss"]) == pytest.approx(float(m2["loss"]), rel=1e-6)
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-6), host(g1), host(g2))
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), host(g1), host(g2))
 
 
 def test_fsdp8_state_bytes_per_device_from_compiled_step():

@@ -141,6 +141,63 @@ def test_resume_refuses_to_cross_stages_and_stage_errors(data_path, tmp_path):
         trainer.train(too_long, tmp_path / "long", model=tiny())
 
 
+def test_stage_steps_from_epochs_or_num_steps(data_path):
+    c = config(data_path, batch_size=4)
+    c.stage2.update(num_steps=-1, epochs=1.5)
+    assert trainer.stage_steps(c, 8) == 3  # 1.5 epochs x 8 records / 4 per step
+    assert trainer.stage_steps(c, 9) == 4  # a partial last step counts (13.5 records)
+    c.stage2.epochs = 0.01
+    assert trainer.stage_steps(c, 8) == 1  # at least one step
+    c.stage2.num_steps = 5
+    assert trainer.stage_steps(c, 8) == 5  # an explicit step count wins over epochs
+    c.train.stage = 1  # each stage reads its own section
+    c.stage1.update(num_steps=-1, epochs=2.0)
+    assert trainer.stage_steps(c, 8) == 4
+
+
+class Interrupted(Exception):
+    pass
+
+
+def interrupt_at(step: int) -> trainer.Hook:
+    """A hook that stops the run in process after `step` (its state is not saved: the last checkpoint is older)."""
+
+    def hook(s, state):
+        if s == step:
+            raise Interrupted(s)
+
+    return hook
+
+
+def test_interrupted_run_resumes_bitwise_exact(data_path, tmp_path):
+    """Interrupted in process at step 5 (checkpoint at 3), resumed in the same workdir: every step's batch CRC and loss
+    and the final parameters and optimiser state equal the uninterrupted run's bit for bit. grad_accum 2 on a
+    data x tensor mesh, 3 epochs of 8 records (reshuffled each epoch), the stage's length from `epochs`."""
+    c = config(data_path, batch_size=4, grad_accum=2, ckpt_every=3, log_every=1, eval_every=1)
+    c.mesh.update(data=2, fsdp=1, tensor=4)
+    c.stage2.update(num_steps=-1, epochs=3.0)
+    c.optim.warmup_frac = 0.0
+    reference = trainer.train(c, tmp_path / "ref", model=tiny(), hooks=[interrupt_at(-1)])
+    assert [h["step"] for h in reference.history] == [1, 2, 3, 4, 5, 6]
+    # The cosine schedule spans exactly the stage's 6 steps (no warmup, end lr 0): step s runs at lr(s - 1).
+    expected = [c.optim.lr * 0.5 * (1 + np.cos(np.pi * s / 6)) for s in range(6)]
+    np.testing.assert_allclose([h["lr"] for h in reference.history], expected, rtol=1e-6)
+
+    with pytest.raises(Interrupted):
+        trainer.train(c, tmp_path / "run", model=tiny(), hooks=[interrupt_at(5)])
+    assert checkpoint.Checkpointer(tmp_path / "run" / "checkpoints").latest_step() == 3
+    resumed = trainer.train(c, tmp_path / "run", model=tiny(), hooks=[interrupt_at(-1)])
+    assert [h["step"] for h in resumed.history] == [4, 5, 6]
+
+    a, b = read_jsonl(tmp_path / "ref" / "metrics.jsonl"), read_jsonl(tmp_path / "run" / "metrics.jsonl")
+    assert sorted(a) == sorted(b) == [1, 2, 3, 4, 5, 6]
+    assert len({a[s]["batch_crc32"] for s in a}) == 6  # distinct batches, so a skipped or repeated one shows
+    for key in ("batch_crc32", "loss", "grad_norm", "token_accuracy", "lr"):
+        assert [a[s][key] for s in a] == [b[s][key] for s in a], key
+    for want, got in zip(jax.tree.leaves(reference.state), jax.tree.leaves(resumed.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(want), np.asarray(got))
+
+
 STEPS = 7  # checkpoints at 3, 6 and 7 (ckpt_every=3)
 
 
