@@ -298,3 +298,22 @@ def test_spatialpoint_config_over_a_plain_folder_copies_the_rgb_tower(tied, tmp_
     reloaded_config, reloaded = checkpoint.load_hf_folder(out)
     assert reloaded_config == sp_config
     assert jax.tree.structure(reloaded) == jax.tree.structure(params)
+
+
+def test_bf16_folder_loads_exactly(tmp_path):
+    """Qwen3-VL ships bfloat16 safetensors: every value widens to float32 exactly (equal to the same weights saved in
+    float32), or stays bf16 bit for bit when asked."""
+    config = tiny_config()
+    model = tiny_hf_model(config, seed=3).to(torch.bfloat16)
+    model.save_pretrained(tmp_path / "bf16")
+    with safe_open(tmp_path / "bf16" / "model.safetensors", "pt") as f:
+        assert {f.get_slice(k).get_dtype() for k in f.keys()} == {"BF16"}
+    model.float().save_pretrained(tmp_path / "f32")  # the same (bf16-representable) values in float32
+    _, want = checkpoint.load_hf_folder(tmp_path / "f32")
+    sd = {k: v.numpy() for k, v in model.state_dict().items()}
+    for dtype in (np.float32, jax.numpy.bfloat16):
+        _, params = checkpoint.load_hf_folder(tmp_path / "bf16", dtype=dtype)
+        assert {np.asarray(x).dtype for x in jax.tree.leaves(params)} == {np.dtype(dtype)}
+        jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b)), params, want)
+        emb = np.asarray(params["language_model"]["embed_tokens"]["embedding"], np.float32)
+        np.testing.assert_array_equal(emb, sd["model.language_model.embed_tokens.weight"])

@@ -215,7 +215,9 @@ def test_viz_draws_rings_at_the_points(tmp_path):
 
 
 @needs_rgbd
-def test_cli_end_to_end_on_a_real_frame(model_dir, tmp_path, capsys):
+def test_cli_end_to_end_on_a_real_frame(model_dir, tum, tmp_path, capsys):
+    from sp_jax import hf
+
     out_json, out_png = tmp_path / "pred.json", tmp_path / "viz.png"
     argv = ["--model", str(model_dir), "--image", str(RGBD / "TUM_color.png"), "--depth", str(RGBD / "TUM_depth.png")]
     argv += ["--depth-scale", str(TUM_SCALE), "--intrinsics", ",".join(map(str, TUM_K))]
@@ -224,10 +226,14 @@ def test_cli_end_to_end_on_a_real_frame(model_dir, tmp_path, capsys):
     assert predict_lib.main(argv) == 0
     printed = capsys.readouterr().out
     record = json.loads(out_json.read_text())
-    assert printed.startswith("answer: ") and record["image_size"] == [640, 480]
-    assert len(record["points"]) == len(record["xyz_m"])
-    # A random model answers garbage; whichever way the answer parsed, the report says it.
-    assert ("no parsable point in the answer" in printed) == (record["points"] == [])
+    # The CLI's answer is the model's greedy answer to these inputs (same image, depth units, intrinsics, instruction
+    # and token budget), computed here through the Python API: a flag that is dropped or misread changes it.
+    rgb, raw = tum
+    want = hf.from_pretrained(model_dir).predict(
+        rgb, raw, "Point to the globe.", TUM_K, depth_scale_mm=TUM_SCALE, max_new_tokens=6
+    )
+    assert record == json.loads(json.dumps(want.to_json())) and printed == want.summary() + "\n"
+    assert record["image_size"] == [640, 480]
     assert Image.open(out_png).size == (640, 480)
 
 

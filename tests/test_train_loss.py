@@ -92,3 +92,13 @@ def test_no_supervised_token_gives_zero(inputs):
     zeros = jnp.zeros((B, T))
     assert float(chunked(w, hidden, zeros, targets, 2, 4)[0]) == 0.0
     assert not np.any(jax.grad(lambda h: chunked(w, h, zeros, targets, 2, 4)[0])(hidden))
+
+
+def test_rows_not_a_multiple_of_the_chunk_are_refused(inputs):
+    """`dynamic_slice` clamps a chunk that runs past the end, so a ragged last chunk would silently re-count rows."""
+    hidden, w, mask, targets = inputs
+    rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups=2, chunk=4)  # N = 20 rows
+    with pytest.raises(ValueError, match="20 rows per shard group are not a multiple of the chunk 3"):
+        loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, rows, t, weights, counts)
+    with pytest.raises(ValueError, match="not a multiple of the chunk 3"):  # the gradient path checks too
+        jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, r, t, weights, counts)[0])(rows)

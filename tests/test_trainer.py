@@ -4,6 +4,7 @@ the mini config overfitting and both stages on the real SpatialPoint model."""
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -454,11 +455,18 @@ def test_periodic_bench_evaluation_lands_in_metrics(data_path, tmp_path):
     evals = {s: {k: v for k, v in r.items() if k.startswith("eval/")} for s, r in rows.items()}
     assert [s for s, e in evals.items() if e] == [2]  # every eval_every steps, not at the other steps
     ev = evals[2]
-    # The scorer's numbers: a random model's answers are scored (maybe 0), and nothing is missing from the bench.
-    assert 0.0 <= ev["eval/touchable/overall"] <= 1.0 and ev["eval/missing/n"] == 0, ev
     assert {h["step"] for h in result.history if "eval/touchable/overall" in h} == {2}
-    predictions = (tmp_path / "w" / "eval" / "step_2" / "predictions.jsonl").read_text().splitlines()
-    assert sorted(json.loads(x)["id"] for x in predictions) == ["t0", "t1"]
+    saved = (tmp_path / "w" / "eval" / "step_2" / "predictions.jsonl").read_text().splitlines()
+    predictions = [json.loads(x) for x in saved]
+    assert sorted(p["id"] for p in predictions) == ["t0", "t1"] and ev["eval/missing/n"] == 0, ev
+
+    # The logged score is the saved answers' score, by hand: each query scores the fraction of its well-formed
+    # in-range (u, v[, Z]) tuples that land in the mask (row floor(v·48/1000), column floor(u·64/1000)), 0 without one.
+    def by_hand(text):
+        tuples = [tuple(map(int, t)) for t in re.findall(r"\((\d+),\s*(\d+)(?:,\s*\d+)?\)", text)]
+        return np.mean([u < 1000 and v < 1000 and mask[v * 48 // 1000, u * 64 // 1000] for u, v in tuples] or [0])
+
+    assert ev["eval/touchable/overall"] == pytest.approx(np.mean([by_hand(p["text"]) for p in predictions]))
     tb = _tensorboard_scalars(tmp_path / "w")
     assert tb["eval/touchable/overall"] == {2: pytest.approx(ev["eval/touchable/overall"])}
     assert sorted(tb["loss"]) == [1, 2, 3]
