@@ -1,8 +1,12 @@
-"""The answer format `[(u, v, Z), ...]`: formatting, a total parser, and the pixel / camera conversions (DESIGN §3).
+"""The answer format `[(u, v, Z), ...]`: formatting, a total parser, and the pixel / camera conversions.
 
-`u, v` are integers in [0, 1000) relative to the image width / height (u = floor(1000·x/W), clipped to 0..999), `Z` is
-the depth in integer millimetres. The parser never raises: every string yields the valid points it contains plus a
-`(fragment, reason)` for each candidate it refused, so a scorer can count a bad answer as wrong and say why.
+`u, v` are integers in [0, 1000) relative to the image width / height, `Z` is the depth in integer millimetres. The
+pixel rules (docs/data_formats.md): a continuous image coordinate x quantises as u = floor(1000·x/W) (`to_uv`); an
+integer pixel (an annotation, a mask pixel) as u = ceil(1000·col/W) (`uv_of_pixel`); a lookup reads column
+floor(u·W/1000), row floor(v·H/1000) (`pixel_of_uv`), which gives back that integer pixel.
+
+The parser never raises: every string yields the valid points it contains plus a `(fragment, reason)` for each
+candidate it refused, so a scorer can count a bad answer as wrong and say why.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import numpy as np
 from sp_jax import geometry
 
 UV_RANGE = 1000  # u, v in [0, UV_RANGE)
-Z_MAX_MM = 65535  # depth is uint16 millimetres (DESIGN §4); a larger Z cannot come from any depth map
+Z_MAX_MM = 65535  # depth is uint16 millimetres; a larger Z cannot come from any depth map
 
 Point = tuple[int, int, int | None]  # (u, v, Z mm); Z is None when the answer gave a 2-tuple
 
@@ -129,7 +133,8 @@ def format_points(points: Iterable[Sequence[int | None]]) -> str:
 
 
 def to_uv(x: np.ndarray | float, y: np.ndarray | float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates in [0, W] x [0, H] -> int `(u, v)`: floor(1000·x/W), floor(1000·y/H), clipped to 0..999.
+    """Continuous pixel coordinates in [0, W] x [0, H] -> int `(u, v)`: floor(1000·x/W), floor(1000·y/H), clipped to
+    0..999. For points that come from geometry (air targets); an integer pixel quantises with `uv_of_pixel`.
 
     The clip only matters on the far edge (x == W); coordinates outside the image raise instead of being clipped.
     The floor carries a 1e-6 guard (in u units, i.e. 1e-9·W pixels) so that x = u·W/1000 that went through floating
@@ -148,17 +153,39 @@ def to_uv(x: np.ndarray | float, y: np.ndarray | float, width: int, height: int)
     return u, v
 
 
-def uv_of_pixel(col: np.ndarray | int, row: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """The smallest `(u, v)` whose lookup (column floor(u·W/1000), row floor(v·H/1000)) reads pixel (col, row).
+def pixel_of_point(
+    x: np.ndarray | float, y: np.ndarray | float, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous pixel coordinates in [0, W] x [0, H] -> int `(col, row)` of the pixel they fall in: floor, with the
+    far edge (x == W, y == H) in the last pixel. An integer coordinate (an annotated pixel) is that very pixel."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    for name, c, size in (("x", x, width), ("y", y, height)):
+        bad = ~np.isfinite(c) | (c < 0) | (c > size)
+        if bad.any():
+            raise ValueError(f"{name} outside the image [0, {size}]: {c[bad].reshape(-1)[:5].tolist()}")
+    return np.minimum(np.floor(x), width - 1).astype(np.int64), np.minimum(np.floor(y), height - 1).astype(np.int64)
 
-    u = ceil(1000·col/W): exact for W, H <= 1000, where every pixel has such a u (to_uv's floor of a pixel's own
-    coordinate can land on the neighbour to the left). Use it to write ground-truth points that must hit a mask pixel.
+
+def uv_of_pixel(col: np.ndarray | int, row: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The quantisation of an integer pixel (col, row): u = ceil(1000·col/W), v = ceil(1000·row/H), at most 999.
+
+    It is the smallest `(u, v)` whose lookup (`pixel_of_uv`) reads pixel (col, row) back — exact for W, H <= 1000,
+    where every pixel has such a u. (A floor, as `to_uv` does for continuous coordinates, lands on the neighbour up
+    and to the left for most pixels.) For W > 1000 some columns have no u of their own; theirs reads a neighbour.
+    Synthetic targets and lifted external annotations both quantise with this one rule.
     """
     col, row = np.asarray(col, dtype=np.int64), np.asarray(row, dtype=np.int64)
     for name, c, size in (("col", col, width), ("row", row, height)):
         if np.any((c < 0) | (c >= size)):
             raise ValueError(f"{name} outside [0, {size}): {c[(c < 0) | (c >= size)].reshape(-1)[:5].tolist()}")
-    return -(-UV_RANGE * col // width), -(-UV_RANGE * row // height)
+    u = np.minimum(-(-UV_RANGE * col // width), UV_RANGE - 1)
+    return u, np.minimum(-(-UV_RANGE * row // height), UV_RANGE - 1)
+
+
+def pixel_of_uv(u: np.ndarray | int, v: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """`(row, col)` a mask or depth lookup reads for `(u, v)`: floor(v·H/1000), floor(u·W/1000), in exact integer
+    arithmetic (the project's rule; RoboAfford-Eval queries use its official rule, `eval.roboafford.official_pixel`)."""
+    return (np.asarray(v) * height) // UV_RANGE, (np.asarray(u) * width) // UV_RANGE
 
 
 def from_uv(u: np.ndarray | int, v: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:

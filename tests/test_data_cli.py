@@ -112,7 +112,9 @@ def test_build_roboafford_json(tmp_path):
     ]
     assert cli.main([*args, "--out", str(tmp_path / "out")]) == 0
     rec = tfds_builder.RecordSource(tmp_path / "out" / "tfds" / "spatialpoint" / "1.0.0", "train")[0]
-    assert rec["answer"] == "[(500, 250, 800)]" and rec["question"] == "Point to the cup."
+    # (0.5, 0.25) of 40x30 is pixel (20, 7); an integer pixel quantises as u = ceil(1000·20/40) = 500,
+    # v = ceil(1000·7/30) = 234, which reads row floor(234·30/1000) = 7 back (docs/data_formats.md).
+    assert rec["answer"] == "[(500, 234, 800)]" and rec["question"] == "Point to the cup."
 
 
 def test_bad_size_argument():

@@ -31,8 +31,9 @@ def converted(tmp_path_factory):
 
 
 def _uv(col, row, w, h):
-    """A (u, v) whose pixel (u·W/1000, v·H/1000) falls in column `col`, row `row`: u = ceil(1000·col / W)."""
-    return int(np.ceil(1000 * col / w)), int(np.ceil(1000 * row / h))
+    """A (u, v) that the official rule reads as column `col`, row `row`: u = round(1000·col / W) (|u·W/1000 - col| is
+    at most 0.5·W/1000 < 0.5 for W < 1000, so int(round(u/1000·W)) gives col back)."""
+    return round(1000 * col / w), round(1000 * row / h)
 
 
 def _sample(mask, inside, n, rng):
@@ -48,6 +49,7 @@ def test_conversion_matches_the_benchmark(converted):
     assert counts == {"OAP": 124, "OAR": 114, "SAL": 100}
     for q, e in zip(queries, entries, strict=True):
         assert q.category == CATS[e["category"]] and q.depth_ref is None and q.image_size == (640, 480)
+        assert q.pixel_rule == "roboafford"
         assert "Your answer" not in q.question and e["question"].startswith(q.question)
     # Thresholded masks are written losslessly: spot-check the spatial (JPEG) ones and one object mask.
     for i in [i for i, e in enumerate(entries) if e["category"] == "spatial affordance"][:10] + [0]:
@@ -79,13 +81,14 @@ def test_fixed_mix_equals_official_rules(converted):
             pts.append((1000 + i, 10))  # outside the image: a miss under the official rules
         if i % 11 == 0:
             pts = []  # no parsable point: 0
-        # (u, v) 2-tuples and (u, v, Z) triples alike; the official protocol maps x = u·W/1000, y = v·H/1000.
+        # (u, v) 2-tuples and (u, v, Z) triples alike; the official evaluation.py reads the normalised point
+        # (u/1000, v/1000) at column int(round(x·W)), row int(round(y·H)) (Python round); outside the image: a miss.
         text = "[" + ", ".join(f"({u}, {v})" if k % 2 else f"({u}, {v}, 900)" for k, (u, v) in enumerate(pts)) + "]"
         pred[q.id] = text if pts else "I can't tell."
         hits = []
         for u, v in pts:
-            x, y = u * w / 1000, v * h / 1000
-            hits.append(0 <= x < w and 0 <= y < h and bool(m[int(y), int(x)]))
+            x, y = int(round(u / 1000 * w)), int(round(v / 1000 * h))
+            hits.append(0 <= x < w and 0 <= y < h and bool(m[y, x]))
         official.append(sum(hits) / len(hits) if hits else 0.0)
     cat = [CATS[e["category"]] for e in entries]
     want = {c: float(np.mean([s for s, k in zip(official, cat, strict=True) if k == c])) for c in ("OAP", "OAR", "SAL")}

@@ -30,7 +30,7 @@ def test_targets_lie_in_the_mask_with_the_depth_of_their_pixel(queries):
         parsed = pts.parse(q.answer)
         assert not parsed.dropped and len(parsed.points) == len(q.points) >= 1
         u, v, z = np.array(parsed.points).T
-        rows, cols = touchable.pixel_of(u, v, SIZE[1], SIZE[0])
+        rows, cols = pts.pixel_of_uv(u, v, SIZE[1], SIZE[0])
         assert q.meta["mask"][rows, cols].all(), q.id  # Acc2D = 1
         np.testing.assert_array_equal(z, scene.depth_mm[rows, cols])  # MAE_Z = 0
         assert q.meta["category"] == touchable.CATEGORY[q.subtype]
@@ -52,7 +52,7 @@ def test_sample_in_mask_handles_images_wider_than_1000_pixels():
     mask[1, 1000:1010] = True
     depth = np.full(mask.shape, 700, np.uint16)
     uvz = touchable.sample_in_mask(mask, depth, 10, np.random.default_rng(0))
-    rows, cols = touchable.pixel_of(uvz[:, 0], uvz[:, 1], 2500, 3)
+    rows, cols = pts.pixel_of_uv(uvz[:, 0], uvz[:, 1], 2500, 3)
     assert len(uvz) >= 3 and mask[rows, cols].all()  # columns that no u reaches are never chosen
 
 
@@ -88,7 +88,7 @@ def test_lifting_roboafford_json(tmp_path):
     assert len(out) == 1
     frame, qa = out[0]
     assert qa.question == "Where to grasp the mug?" and qa.subtype == "object_affordance"
-    assert pts.parse(qa.answer).points == [(262, 106, 900), (997, 996, 900)]
+    assert pts.parse(qa.answer).points == [(250, 100, 900), (975, 967, 900)]  # pixels (10, 3), (39, 29)
     assert report.skipped == {rep.POINTS_OUTSIDE: 1, rep.NO_DEPTH_AT_POINT: 3}  # (2, 2) dropped + record "nz"
 
 

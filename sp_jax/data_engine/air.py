@@ -19,7 +19,6 @@ from sp_jax import geometry
 from sp_jax import points as pts
 from sp_jax.data_engine import report as rep
 from sp_jax.data_engine.frames import QA, Frame
-from sp_jax.data_engine.touchable import pixel_of
 
 SUBTYPES = ("direction", "direction_offset", "body_length", "between", "between_offset")
 MIN_LIFTED = 10  # an object needs this many pixels with valid depth for a proxy box
@@ -82,7 +81,7 @@ def check_targets(frame: Frame, objects: Sequence[AirObject], meta: dict[str, An
     if "distance_m" in meta:
         c = objects[meta.get("distance_from", anchors[0])].box.center
         ok &= np.abs(np.linalg.norm(xyz - c, axis=-1) - meta["distance_m"]) <= DISTANCE_TOL_M
-    rows, cols = pixel_of(uvz[:, 0], uvz[:, 1], w, h)
+    rows, cols = pts.pixel_of_uv(uvz[:, 0], uvz[:, 1], w, h)
     surface = frame.depth_mm[rows, cols].astype(np.int64)
     explained = np.any([o.mask[rows, cols] for o in objects], axis=0)
     ok &= (surface == 0) | (uvz[:, 2] <= surface + HIDDEN_TOL_MM) | explained

@@ -1,7 +1,8 @@
 """Touchable QA: surface points lifted to (u, v, Z) through the depth map (paper §3.1, Table 1 subtypes).
 
 A (u, v) answer denotes the pixel (column floor(u·W/1000), row floor(v·H/1000)) — the pixel the scorer reads — so
-Z is always the depth of *that* pixel, and synthetic targets are drawn as (u, v) whose pixel lies in the mask.
+Z is always the depth of *that* pixel. Synthetic targets (mask pixels) and external annotations (pixel coordinates)
+are quantised by the same rule, `points.uv_of_pixel`, so that an annotated pixel reads back as itself.
 """
 
 from __future__ import annotations
@@ -27,17 +28,16 @@ CATEGORY = {
 MIN_PIXELS = 12  # a target region smaller than this is too small to point at reliably
 
 
-def pixel_of(u: np.ndarray, v: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """(row, col) the scorer reads for (u, v), in exact integer arithmetic."""
-    return (np.asarray(v) * height) // pts.UV_RANGE, (np.asarray(u) * width) // pts.UV_RANGE
-
-
 def lift(xy: np.ndarray, depth_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates `xy [N, 2]` (inside the image) -> `(uvz int [N, 3], valid bool [N])`; Z is the depth at the
-    pixel (u, v) denotes, `valid` is False where that depth is 0."""
+    """Pixel coordinates `xy [N, 2]` (x = column, y = row, inside the image) -> `(uvz int [N, 3], valid bool [N])`.
+
+    (x, y) denotes the pixel it falls in (an integer annotation: that pixel), quantised with `points.uv_of_pixel`; Z is
+    the depth at the pixel the resulting (u, v) reads back; `valid` is False where that depth is 0.
+    """
     h, w = depth_mm.shape
-    u, v = pts.to_uv(xy[:, 0], xy[:, 1], w, h)
-    rows, cols = pixel_of(u, v, w, h)
+    cols, rows = pts.pixel_of_point(xy[:, 0], xy[:, 1], w, h)
+    u, v = pts.uv_of_pixel(cols, rows, w, h)
+    rows, cols = pts.pixel_of_uv(u, v, w, h)
     z = depth_mm[rows, cols].astype(np.int64)
     return np.stack([u, v, z], axis=-1), z > 0
 
@@ -46,10 +46,10 @@ def sample_in_mask(mask: np.ndarray, depth_mm: np.ndarray, n: int, rng: np.rando
     """Up to `n` distinct (u, v, Z) [n, 3] whose pixels lie in `mask` with valid depth (fewer if the mask is small)."""
     h, w = mask.shape
     rows, cols = np.nonzero(mask & (depth_mm > 0))
-    # The smallest u whose pixel is `col`; for W > 1000 some columns have none (u steps over them): drop those.
-    u, v = -(-pts.UV_RANGE * cols // w), -(-pts.UV_RANGE * rows // h)
-    ok = ((u * w) // pts.UV_RANGE == cols) & ((v * h) // pts.UV_RANGE == rows) & (u < pts.UV_RANGE) & (v < pts.UV_RANGE)
-    idx = np.flatnonzero(ok)
+    u, v = pts.uv_of_pixel(cols, rows, w, h)
+    # For W > 1000 some columns have no u of their own (u steps over them): drop those.
+    back_rows, back_cols = pts.pixel_of_uv(u, v, w, h)
+    idx = np.flatnonzero((back_cols == cols) & (back_rows == rows))
     pick = rng.choice(idx, size=min(n, idx.size), replace=False)
     return np.stack([u[pick], v[pick], depth_mm[rows[pick], cols[pick]].astype(np.int64)], axis=-1)
 

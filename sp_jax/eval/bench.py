@@ -30,6 +30,9 @@ AIR_CATEGORY = {  # metrics category of each subtype (paper Table: direction, be
 DISTANCE_SUBTYPES = ("direction_offset", "body_length", "between_offset")
 _DIRECTION_SUBTYPES = ("direction", "direction_offset", "body_length")
 MASK_THRESHOLD = 127  # mask pixel value > 127 is valid
+# How a touchable (u, v) reads its mask pixel (sp_jax.eval.metrics.PIXEL_RULES): "floor" is the project's rule,
+# "roboafford" RoboAfford-Eval's official one (round of the normalised point; docs/evaluation.md).
+PIXEL_RULES = ("floor", "roboafford")
 
 
 class BenchError(ValueError):
@@ -57,6 +60,7 @@ class Query:
     depth: Path | None = None  # optional model-input depth (uint16 PNG, mm); touchable falls back to depth_ref
     mask: Path | None = None
     depth_ref: Path | None = None
+    pixel_rule: str = "floor"  # touchable: one of PIXEL_RULES
     subtype: str | None = None
     intrinsics: geometry.Intrinsics | None = None
     objects: tuple[AirObject, ...] = ()
@@ -202,8 +206,15 @@ def parse_query(record: Any, where: str, root: Path) -> Query:
     )
     if kind == "touchable":
         category = line.string("category")
+        pixel_rule = line.string("pixel_rule", optional=True) or "floor"
+        if pixel_rule not in PIXEL_RULES:
+            raise line.fail("pixel_rule", f"expected one of {PIXEL_RULES}, got {pixel_rule!r}")
         return Query(
-            **common, category=category, mask=line.path("mask"), depth_ref=line.path("depth_ref", optional=True)
+            **common,
+            category=category,
+            mask=line.path("mask"),
+            depth_ref=line.path("depth_ref", optional=True),
+            pixel_rule=pixel_rule,
         )
     if kind == "air":
         return Query(**common, **_air_fields(line))

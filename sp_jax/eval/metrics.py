@@ -1,13 +1,17 @@
-"""Touchable and air metrics of SpatialPoint-Bench (DESIGN §6, paper §3.4 and supplement §A).
+"""Touchable and air metrics of SpatialPoint-Bench (paper §3.4 and supplement §A; the rules: docs/evaluation.md).
 
 Geometry comes only from `sp_jax.geometry` (the module the data engine synthesises with), and the answer parsing only
 from `sp_jax.points`. Conventions that the paper leaves implicit and this scorer fixes:
 
 - A point is a well-formed integer tuple of the answer. Tuples outside the valid range (`u`/`v` outside [0, 1000),
-  impossible Z) are predicted points that are wrong: misses for touchable, relation-wrong for air.
+  impossible Z) are predicted points that are wrong: misses for touchable, relation-wrong for air — except that a
+  touchable point with `u, v` in range and an impossible Z is still scored by its mask (Acc2D is 2D: Z never changes
+  it); its Z is counted as out of range for MAE_Z instead.
 - A query with no point (empty, unparsable, or no prediction at all) scores 0 (touchable) and counts as one wrong point
   in every air denominator it belongs to, so silence never raises a micro average.
-- A touchable point `(u, v, ...)` is looked up at column floor(u·W/1000), row floor(v·H/1000).
+- A touchable point `(u, v, ...)` is looked up by the query's pixel rule: "floor" (the synthetic bench) reads column
+  floor(u·W/1000), row floor(v·H/1000); "roboafford" (RoboAfford-Eval) is its official `evaluation.py` rule,
+  `roboafford_pixel`. A point whose pixel falls outside the image is a miss that counts.
 - MAE_Z uses points with a Z and a valid (non-zero) reference depth; the others are counted, not averaged.
 """
 
@@ -53,6 +57,7 @@ class PointResult:
     dist_err_m: float | None = None  # |r - r*| (air, distance-constrained, valid Z)
     z_err_mm: float | None = None  # |Z - Z_ref| (touchable with a reference depth)
     z_ref_invalid: bool = False  # touchable: the reference depth is 0 (invalid) at this point's pixel
+    z_out_of_range: bool = False  # touchable: u, v in range but Z outside (0, 65535] (scored in 2D, not in MAE_Z)
 
 
 @dataclass
@@ -77,24 +82,41 @@ class QueryResult:
 # Per query.
 
 
-def _pixel(u: int, v: int, size: tuple[int, int]) -> tuple[int, int]:
-    """(row, col) = (floor(v·H/1000), floor(u·W/1000)), in exact integer arithmetic."""
+def roboafford_pixel(u: int, v: int, size: tuple[int, int]) -> tuple[int, int] | None:
+    """(row, col) RoboAfford-Eval's official `evaluation.py` reads for a point (u, v): it takes the normalised point
+    x = u/1000, y = v/1000 and reads column int(round(x·W)), row int(round(y·H)) — Python's round, half to even — of
+    the mask; None when that pixel is outside the image (a miss that still counts in the query's denominator)."""
     w, h = size
-    return (v * h) // points.UV_RANGE, (u * w) // points.UV_RANGE
+    col, row = int(round(u / points.UV_RANGE * w)), int(round(v / points.UV_RANGE * h))
+    return (row, col) if 0 <= col < w and 0 <= row < h else None
+
+
+def floor_pixel(u: int, v: int, size: tuple[int, int]) -> tuple[int, int]:
+    """(row, col) = (floor(v·H/1000), floor(u·W/1000)): the project's lookup (`points.pixel_of_uv`)."""
+    row, col = points.pixel_of_uv(u, v, *size)
+    return int(row), int(col)
+
+
+PIXEL_RULES = {"floor": floor_pixel, "roboafford": roboafford_pixel}
 
 
 def score_touchable(q: Query, parsed: points.ParseResult) -> list[PointResult]:
     mask = bench_lib.load_mask(q)
     depth = bench_lib.load_depth(q) if q.depth_ref is not None else None
+    lookup = PIXEL_RULES[q.pixel_rule]
+    in_range = lambda t: len(t) == 3 and all(0 <= c < points.UV_RANGE for c in t[:2])
+    # Out-of-range tuples with u, v in range have an impossible Z: still scored in 2D, their Z counted as invalid.
+    candidates = [(p, False) for p in parsed.points] + [(t, True) for t in parsed.out_of_range if in_range(t)]
     out = []
-    for u, v, z in parsed.points:
-        row, col = _pixel(u, v, q.image_size)
-        result = PointResult((u, v, z), bool(mask[row, col]))
-        if depth is not None and z is not None:
-            ref = int(depth[row, col])
-            result.z_err_mm, result.z_ref_invalid = (float(abs(z - ref)), False) if ref > 0 else (None, True)
+    for uvz, bad_z in candidates:
+        pixel = lookup(uvz[0], uvz[1], q.image_size)
+        result = PointResult(tuple(uvz), pixel is not None and bool(mask[pixel]), z_out_of_range=bad_z)
+        if depth is not None and pixel is not None and uvz[2] is not None and not bad_z:
+            ref = int(depth[pixel])
+            result.z_err_mm, result.z_ref_invalid = (float(abs(uvz[2] - ref)), False) if ref > 0 else (None, True)
         out.append(result)
-    return out + [PointResult(t, False) for t in parsed.out_of_range]  # outside the image / impossible Z: misses
+    # u or v outside [0, 1000): outside the image, misses.
+    return out + [PointResult(t, False) for t in parsed.out_of_range if not in_range(t)]
 
 
 def score_air(q: Query, parsed: points.ParseResult, rules: AirRules) -> list[PointResult]:
@@ -153,6 +175,7 @@ def touchable_metrics(results: Sequence[QueryResult]) -> dict[str, Any]:
         "n_queries": len(results),
         "n_points": len(pts),
         "n_depth_invalid": sum(p.z_ref_invalid for p in pts),
+        "n_z_out_of_range": sum(p.z_out_of_range for p in pts),
         "n_no_z": sum(r.parsed.missing_z for r in results),
         "n_no_point": sum(not r.points for r in results),
     }

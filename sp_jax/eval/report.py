@@ -50,7 +50,8 @@ def format_tables(metrics: dict[str, Any]) -> str:
         )
         parts.append(
             f"\n{t['n_queries']} queries, {t['n_points']} points; {t['n_no_point']} queries without a point, "
-            f"{t['n_no_z']} points without Z, {t['n_depth_invalid']} points on invalid reference depth."
+            f"{t['n_no_z']} points without Z, {t['n_z_out_of_range']} with Z out of range, "
+            f"{t['n_depth_invalid']} points on invalid reference depth."
         )
     if "air" in metrics:
         a = metrics["air"]

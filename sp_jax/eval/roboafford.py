@@ -28,9 +28,10 @@ FORMAT_SENTENCE = " Your answer should be formatted"  # start of the benchmark's
 
 
 def official_mask(path: str | Path) -> np.ndarray:
-    """bool `[H, W]`: grayscale value / 255 > 0.5 (the official rule, for PNG and JPG masks alike)."""
+    """bool `[H, W]`: value / 255 > 0.5 of the mask's first channel (the official rule, for PNG and JPG alike)."""
     with Image.open(path) as im:
-        return np.asarray(im.convert("L"), dtype=np.float64) / 255.0 > 0.5
+        values = np.asarray(im, dtype=np.float64) / 255.0
+    return (values[..., 0] if values.ndim > 2 else values) > 0.5
 
 
 def instruction(question: str) -> str:
@@ -90,6 +91,7 @@ def convert(src: str | Path, out: str | Path) -> list[bench_lib.Query]:
                 "image_size": [w, h],
                 "mask": f"masks/{mask_name}",
                 "depth_ref": None,
+                "pixel_rule": "roboafford",
                 "question": instruction(question),
                 "source_mask": e["mask"],
             }
