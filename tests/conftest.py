@@ -1,4 +1,11 @@
-"""Shared test setup: 8 simulated CPU devices (set before jax is imported) and float32 matmuls."""
+"""Shared test setup: 8 simulated CPU devices (set before jax is imported) and the matmul precision policy.
+
+Precision (docs/testing.md): tests run at the backend's default matmul precision, as production does (sp-jax never
+sets `jax_default_matmul_precision`). Tests marked `highest_precision` (module-wide in the parity modules: they compare
+with HF / PyTorch / float64 references at 1e-4 and tighter) run at "highest"; on XLA:CPU the two give the same bits
+(`test_model.py::test_logits_match_hf_at_default_precision` checks it); on GPU/TPU only "highest" meets those
+tolerances. Module-scoped fixtures are built before this function-scoped setting applies (the same bits on CPU).
+"""
 
 import os
 
@@ -6,5 +13,13 @@ os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
-jax.config.update("jax_default_matmul_precision", "highest")
+
+@pytest.fixture(autouse=True)
+def _matmul_precision(request):
+    if request.node.get_closest_marker("highest_precision"):
+        with jax.default_matmul_precision("highest"):
+            yield
+    else:
+        yield

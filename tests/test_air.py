@@ -32,7 +32,9 @@ def _assert_perfect(m):
     assert m["missing"]["n"] == 0
 
 
-def test_synthetic_targets_score_perfectly(tmp_path):
+def test_synthetic_targets_score_perfectly_consistency(tmp_path):
+    """A consistency check, not a reference: the generator and the scorer share `sp_jax.geometry`, so an error there
+    passes here (test_geometry.py and test_eval_metrics.py check the geometry and the scores by hand)."""
     frames_qas = [samples.scene_qas(seed, (72, 96)) for seed in range(6)]
     air_qas = [q for _, qs in frames_qas for q in qs if q.kind == "air"]
     assert {q.subtype for q in air_qas} == set(air.SUBTYPES)

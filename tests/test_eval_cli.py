@@ -5,10 +5,14 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
+from test_predict import random_params, real_token_config
 
-from sp_jax import cli, points
+from sp_jax import cli, points, tokenizer
 from sp_jax.eval import bench, report
 from sp_jax.eval import run as run_lib
+from sp_jax.generate import SamplingConfig
+from sp_jax.hf.api import Model
+from sp_jax.input_pipeline.processor import ProcessorConfig
 
 
 @pytest.fixture
@@ -115,6 +119,25 @@ def test_draw_query_marks_points(bench_file, tmp_path):
     r = int(max(3.0, 0.012 * 80))
     assert tuple(image[int(y) - r, int(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
     assert image.shape == (60, 80, 3)
+
+
+def test_batched_left_padded_generation_equals_one_query_at_a_time(bench_file):
+    """Greedy answers of a tiny random SpatialPoint: the bench's 4 queries in one left-padded batch (prompts of two
+    lengths) equal 4 one-query calls. Padding that leaked into attention, positions or the decode would differ."""
+    config = real_token_config("spatialbot")
+    model = Model(config, random_params(config))
+    fn = run_lib.generate_fn_for(
+        model,
+        tokenizer.load_tokenizer(),
+        SamplingConfig(do_sample=False),
+        8,
+        processor_config=ProcessorConfig((32, 32)),
+    )
+    queries = bench.load_bench(bench_file)
+    assert len({len(q.question) for q in queries}) == 2
+    batched = fn(queries)
+    assert batched == [fn([q])[0] for q in queries]
+    assert batched[0] != batched[2], batched  # the answers depend on the prompt
 
 
 @pytest.mark.slow

@@ -12,6 +12,9 @@ from jax.sharding import PartitionSpec
 from sp_jax import hf, sharding
 from sp_jax.input_pipeline.positions import token_types
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 GRIDS = np.array([[1, 4, 4], [1, 4, 6]])  # 16 + 24 patches → 4 + 6 merged tokens
 
 

@@ -18,6 +18,9 @@ from sp_jax.hf.torch_spatialpoint import SpatialPointForConditionalGeneration
 from sp_jax.models.config import DepthConfig
 from sp_jax.models.model import spatialpoint_from_qwen3vl
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 PLAIN = tiny_config(tie_word_embeddings=False)
 CONFIG = PLAIN.replace(depth={"input": "spatialbot"})
 IMG, VS, VE = CONFIG.image_token_id, CONFIG.vision_start_token_id, CONFIG.vision_end_token_id
@@ -87,6 +90,8 @@ def test_from_pretrained_reads_the_spatialpoint_folder(exported):
 
 
 def test_logits_equal_torch_spatialpoint(exported, inputs):
+    """Both sides take their depth positions from the same `rope_index`: for those this is a consistency check. The
+    positions themselves are checked by hand (test_positions.py, test_torch_spatialpoint.py)."""
     torch_model, _, model = exported
     with torch.no_grad():
         theirs = torch_model(**_torch(inputs)).logits.numpy()

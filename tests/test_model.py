@@ -18,6 +18,9 @@ from sp_jax.models.model import SpatialPointModel, check_batch, init_params
 from sp_jax.models.text import KVCache
 from sp_jax.models.vision_layout import vision_inputs
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 CONFIG = tiny_config()
 IMG, VS, VE = CONFIG.image_token_id, CONFIG.vision_start_token_id, CONFIG.vision_end_token_id
 
@@ -130,6 +133,30 @@ def test_logits_match_hf(references, case, tied):
     diff = np.abs(ours[real] - ref[real]).max()
     print(f"{case} tied={config.tie_word_embeddings}: max |logits - HF| = {diff:.2e} (scale {np.abs(ref).max():.1f})")
     assert diff < 1e-4
+
+
+# Max |logits - HF| at the backend's default f32 matmul precision, relative to the largest |logit| (docs/testing.md):
+# XLA:CPU computes f32 dots in f32 at every precision setting (so the 1e-4 above holds); GPUs default to TF32 (10-bit
+# mantissa) and TPUs to one bf16 pass (7-bit), whose rounding errors grow with the contraction length.
+DEFAULT_PRECISION_TOLERANCE = {"cpu": 1e-4, "gpu": 1e-2, "tpu": 3e-2}
+
+
+def test_logits_match_hf_at_default_precision(references):
+    """Production never raises the matmul precision: parity at the backend's default, with the tolerance it allows."""
+    config, hf, params = references(True)
+    samples, pad_to, side = CASES["batch_of_two_left_padded"]
+    batch, hf_kwargs, _ = make_inputs(samples, config, pad_patches_to=pad_to, pad_side=side)
+    with jax.default_matmul_precision("default"):
+        ours = forward_logits(config, params, batch)
+    with torch.no_grad():
+        ref = hf(**hf_kwargs).logits.numpy()
+    real = batch["attention_mask"].astype(bool)
+    scale = np.abs(ref[real]).max()
+    backend = jax.default_backend()
+    assert np.abs(ours[real] - ref[real]).max() < DEFAULT_PRECISION_TOLERANCE[backend] * max(scale, 1.0)
+    if backend == "cpu":  # the measured fact behind the CPU entry: default and highest give the same bits here
+        with jax.default_matmul_precision("highest"):
+            np.testing.assert_array_equal(forward_logits(config, params, batch), ours)
 
 
 def test_prefill_and_decode_steps_equal_the_full_forward(references):

@@ -108,7 +108,7 @@ def test_two_processes_get_disjoint_covering_shards(dataset_dir, processor):
     assert not seen[0] & seen[1] and seen[0] | seen[1] == set(range(N_RECORDS))
 
 
-def test_worker_process_gives_the_same_batches(dataset_dir, processor):
+def test_worker_process_gives_the_same_batches_and_resumes(dataset_dir, processor):
     # One worker keeps the test cheap (each worker re-imports jax/TFDS); grain interleaves more workers the same way.
     serial, _ = pipeline.make_iterator(
         _data_config(dataset_dir), CONFIG, batch_size=BATCH, tokenizer=processor.tokenizer
@@ -118,7 +118,17 @@ def test_worker_process_gives_the_same_batches(dataset_dir, processor):
     )
     for _ in range(3):
         _assert_batches_equal(next(serial), next(parallel))
+    # A checkpoint of the worker iterator resumes in a fresh one (new worker process) at the next batch, across the
+    # epoch boundary (the sixth batch starts the reshuffled second epoch).
+    state = parallel.get_state()
     parallel.close()
+    resumed, _ = pipeline.make_iterator(
+        _data_config(dataset_dir, workers=1), CONFIG, batch_size=BATCH, tokenizer=processor.tokenizer
+    )
+    resumed.set_state(state)
+    for _ in range(3):
+        _assert_batches_equal(next(serial), next(resumed))
+    resumed.close()
 
 
 def test_corrupt_and_bad_records_are_named(tmp_path, processor, monkeypatch):

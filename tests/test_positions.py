@@ -1,4 +1,5 @@
-"""M-RoPE positions vs HF `Qwen3VLModel.get_rope_index`, the spec §8.1 worked example, and the depth segment modes."""
+"""M-RoPE positions vs HF `Qwen3VLModel.get_rope_index`, the spec §8.1 worked example, and the depth segment modes
+(each `depth.positions` x `depth.markers` layout through the processor against positions written out by hand)."""
 
 import functools
 import types
@@ -10,6 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel
 
+from sp_jax import tokenizer as tokenizer_lib
+from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.input_pipeline.positions import rope_index, token_types
 from sp_jax.models.config import DepthConfig, ModelConfig
 
@@ -184,3 +187,45 @@ def test_pad_count_mismatch_names_the_sample():
         rope_index(input_ids, types_, np.array([[1, 4, 4], [1, 2, 2]]), attention_mask=mask)
     with pytest.raises(ValueError, match="depth_positions"):
         rope_index(input_ids, types_, igrid, depth_positions="shifted")
+
+
+# The SpatialPoint user turn through the real processor, a 64x96 image (patch grid 4x6 -> merged 2 rows x 3 columns):
+# <|im_start|> user \n <|vision_start|> <|image_pad|>x6 <|vision_end|> M_start <dpt_pad>x6 M_end Point . <|im_end|> \n
+# <|im_start|> assistant \n, with (M_start, M_end) = (<dpt_start>, <dpt_end>) or (<|vision_start|>, <|vision_end|>).
+# Positions written out by hand from the rule of qwen3vl_spec §8 / docs/spatialpoint.md, not computed by rope_index:
+# the image run starts at 4 with T = 4, H = 4 + row, W = 4 + column and advances the text by max(1, 2, 3) = 3.
+_TEXT_0_3 = [[0, 1, 2, 3]] * 3
+_IMAGE_AT_4 = [[4, 4, 4, 4, 4, 4], [4, 4, 4, 5, 5, 5], [4, 5, 6, 4, 5, 6]]
+HAND_POSITIONS = {
+    # sequential: <|vision_end|> 7, M_start 8, the depth run a second image at 9 (rows 9-10, columns 9-11), M_end 12.
+    "sequential": (
+        [[7, 8]] * 3,
+        [[9, 9, 9, 9, 9, 9], [9, 9, 9, 10, 10, 10], [9, 10, 11, 9, 10, 11]],
+        [list(range(12, 20))] * 3,
+        20 - 26,
+    ),
+    # aligned: the depth run repeats the image's ids and takes none of its own: M_end = M_start + 1 = 9.
+    "aligned": ([[7, 8]] * 3, _IMAGE_AT_4, [list(range(9, 17))] * 3, 17 - 26),
+}
+
+
+@pytest.fixture(scope="module")
+def tokenizer():
+    return tokenizer_lib.load_tokenizer()
+
+
+@pytest.mark.parametrize("markers", ["special", "vision"])
+@pytest.mark.parametrize("layout", ["sequential", "aligned"])
+def test_depth_positions_of_each_layout_by_hand(tokenizer, markers, layout):
+    config = ModelConfig(depth=DepthConfig(input="spatialbot", markers=markers, positions=layout))
+    processor = processor_lib.Processor(
+        config, processor_lib.ProcessorConfig(image_size=(64, 96), max_length=64), tokenizer
+    )
+    example = processor(np.zeros((64, 96, 3), np.uint8), np.full((64, 96), 900, np.uint16), "Point.")
+    start, end = (DS, DE) if markers == "special" else (VS, VE)
+    ids = [151644, 872, 198, VS, *[IMG] * 6, VE, start, *[DPT] * 6, end, 2609, 13, 151645, 198, 151644, 77091, 198]
+    assert example["input_ids"].tolist() == ids
+    around, depth, after, delta = HAND_POSITIONS[layout]
+    expected = np.concatenate([_TEXT_0_3, _IMAGE_AT_4, around, depth, after], axis=1)
+    np.testing.assert_array_equal(example["positions"], expected)
+    assert example["rope_delta"] == delta

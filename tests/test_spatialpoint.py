@@ -29,6 +29,9 @@ from sp_jax.models.model import SpatialPointModel, check_batch, depth_tower_from
 from sp_jax.models.vision import VisionTower
 from sp_jax.tokenizer import load_tokenizer
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 REAL_IDS = dict(image_token_id=151655, video_token_id=151656, vision_start_token_id=151652, vision_end_token_id=151653)
 IMG, VS, VE = 151655, 151652, 151653
 DS, DE, DPT = 151669, 151670, 151671

@@ -16,6 +16,9 @@ from hf_reference import tiny_config, tiny_hf_model
 from sp_jax.input_pipeline.positions import rope_index, token_types
 from sp_jax.models.text import KVCache, TextDecoder
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().float().numpy().copy()

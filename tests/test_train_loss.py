@@ -7,6 +7,9 @@ import pytest
 
 from sp_jax.train import loss
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 B, T, H, V = 4, 10, 8, 50
 
 
@@ -102,3 +105,20 @@ def test_rows_not_a_multiple_of_the_chunk_are_refused(inputs):
         loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, rows, t, weights, counts)
     with pytest.raises(ValueError, match="not a multiple of the chunk 3"):  # the gradient path checks too
         jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, r, t, weights, counts)[0])(rows)
+
+
+def test_bf16_rows_get_a_bf16_gradient_close_to_float32(inputs):
+    """Under bf16 compute the hidden rows are bf16: their cotangent must be bf16 too (a float32 one broke the
+    backward pass of the bf16 model: `lax.mul` of bfloat16 and float32), and close to the float32 gradient."""
+    hidden, w, mask, targets = inputs
+    bf16_logits = lambda head, h: jnp.einsum("gch,vh->gcv", h, head["w"].astype(h.dtype))
+
+    def ce(w_, h):
+        rows, t, weights, counts = loss.supervised_rows(h, mask, targets, groups=2, chunk=4)
+        return loss.chunked_cross_entropy(bf16_logits, 4, {"w": w_}, rows, t, weights, counts)[0]
+
+    g_w, g_h = jax.grad(lambda w_, h: 2.0 * ce(w_, h), argnums=(0, 1))(w, hidden.astype(jnp.bfloat16))
+    assert g_h.dtype == jnp.bfloat16 and g_w.dtype == jnp.float32
+    ref_w, ref_h = jax.grad(lambda *a: 2.0 * reference(*a, mask, targets)[0], argnums=(0, 1))(w, hidden)
+    np.testing.assert_allclose(np.asarray(g_h, np.float32), ref_h, rtol=0, atol=0.05 * float(jnp.abs(ref_h).max()))
+    np.testing.assert_allclose(g_w, ref_w, rtol=0, atol=0.05 * float(jnp.abs(ref_w).max()))

@@ -16,6 +16,9 @@ from sp_jax.configs import common
 from sp_jax.train import metrics, optim
 from sp_jax.train import step as st
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 V, H, P, C = 512, 32, 4, 12  # vocab, width, patches per image, patch dim
 box = nn.with_logical_partitioning
 OPTIM = dict(lr=1e-2, warmup_frac=0.0, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0)

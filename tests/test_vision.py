@@ -16,6 +16,9 @@ from sp_jax.models.config import ModelConfig
 from sp_jax.models.vision import VisionTower
 from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
 
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
+
 TOL = 1e-4
 
 CONFIG = tiny_config()

@@ -140,8 +140,13 @@ def _backward(logits_fn, chunk, residuals, cotangents):
     g = cotangents[0]  # the correct count is piecewise constant
     if isinstance(g, jax.custom_derivatives.SymbolicZero):
         g = jnp.zeros((), jnp.float32)
-    head_ct = jax.tree.map(jnp.zeros_like, head) if d_head is None else jax.tree.map(lambda d: d * g, d_head)
-    rows_ct = None if d_rows is None else d_rows * g
+    # Cotangents keep their primal's dtype (bf16 rows under bf16 compute; `g` is float32).
+    head_ct = (
+        jax.tree.map(jnp.zeros_like, head)
+        if d_head is None
+        else jax.tree.map(lambda d: (d * g).astype(d.dtype), d_head)
+    )
+    rows_ct = None if d_rows is None else (d_rows * g).astype(d_rows.dtype)
     return head_ct, rows_ct, None, None, None
 
 
