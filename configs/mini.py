@@ -28,7 +28,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         "mrope_section": (4, 2, 2),
     }
     c.model.tie_word_embeddings = True
-    c.data.update(seq_len=64, max_answer_tokens=24, image_size=32)
+    # `sp-jax data synth` answers hold up to 4 points (66 supervised tokens); its prompts reach ~95 tokens at this image
+    # size, so the config a user tries first trains on the data the project makes (tests/test_bad_inputs.py checks).
+    c.data.update(seq_len=128, max_answer_tokens=80, image_size=32)
     c.mesh.update(data=-1, fsdp=1, tensor=1)
     c.optim.update(lr=3e-3, warmup_frac=0.05, clip_norm=1.0)
     c.stage1.update(num_steps=20)

@@ -131,7 +131,7 @@ class Processor:
         self.pad_id = self.tokenizer.pad_token_id
         self.im_end_id = self.tokenizer.convert_tokens_to_ids(IM_END)
         self._newline_ids = self.tokenizer("\n").input_ids
-        self._special = [t for t in self.tokenizer.all_special_tokens if t]
+        self._special = tokenizer_lib.special_tokens(self.tokenizer)
         mean, std = np.asarray(config.image_mean, np.float32), np.asarray(config.image_std, np.float32)
         self._mean, self._std = mean.reshape(3, 1, 1), std.reshape(3, 1, 1)
 
@@ -196,7 +196,7 @@ class Processor:
     def _check_text(self, text: str, name: str) -> None:
         if not isinstance(text, str):
             raise ValueError(f"{name}: expected a string, got {type(text).__name__}")
-        found = [t for t in self._special if t in text]
+        found = tokenizer_lib.find_special_tokens(text, self._special)
         if found:
             raise ValueError(f"{name}: contains special tokens {found}; they would break the prompt structure")
 

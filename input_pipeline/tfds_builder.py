@@ -26,6 +26,8 @@ from etils import epath
 from PIL import Image
 from tensorflow_datasets.core import utils as tfds_utils
 
+from sp_jax.errors import UserError
+
 NAME = "spatialpoint"
 DATASET_VERSION = "1.0.0"
 KINDS = ("touchable", "air")
@@ -50,7 +52,7 @@ FEATURES = tfds.features.FeaturesDict(
 DECODERS = {"rgb": tfds.decode.SkipDecoding(), "depth_mm": tfds.decode.SkipDecoding()}
 
 
-class RecordError(ValueError):
+class RecordError(UserError):
     """A record that cannot be encoded or decoded; the message names the record, the field and the file."""
 
 
@@ -227,7 +229,12 @@ def write_dataset(
         sources=sources, use_beam=beam_runner is not None, data_dir=str(data_dir), file_format="array_record"
     )
     config = tfds.download.DownloadConfig(beam_runner=beam_runner) if beam_runner is not None else None
-    builder.download_and_prepare(download_config=config)
+    try:
+        builder.download_and_prepare(download_config=config)
+    except AssertionError as e:  # TFDS's way of refusing a split without records
+        if "No examples were yielded" not in str(e):
+            raise
+        raise UserError(f"{data_dir}: {e} (every input of that split was skipped or made no sample)") from e
     return epath.Path(builder.data_dir)
 
 
@@ -286,12 +293,31 @@ def decode_record(raw: Mapping[str, Any], where: str = "") -> dict[str, Any]:
     }
 
 
+def dataset_folder(path: str | epath.PathLike, flag: str = "dataset") -> epath.Path:
+    """The TFDS dataset folder (the one holding `dataset_info.json`) for `path`: either that folder itself or the
+    folder `sp-jax data synth|build --out D` wrote (its `tfds/spatialpoint/1.0.0`). Anything else is a UserError
+    naming `flag` and what was expected."""
+    if not str(path):
+        raise UserError(f"{flag} is empty: set it to the folder `sp-jax data synth|build --out D` wrote")
+    given = epath.Path(path)
+    for candidate in (given, given / "tfds" / NAME / DATASET_VERSION, given / NAME / DATASET_VERSION):
+        if (candidate / "dataset_info.json").is_file():
+            return candidate
+    why = "does not exist" if not given.exists() else "holds no dataset_info.json"
+    raise UserError(
+        f"{flag} = {str(path)!r}: {why}; expected D (what `sp-jax data synth|build --out D` wrote) or "
+        f"D/tfds/{NAME}/{DATASET_VERSION}"
+    )
+
+
 class RecordSource:
     """Random access to one split's decoded records (a grain `RandomAccessDataSource`); errors name the shard file."""
 
     def __init__(self, dataset_dir: str | epath.PathLike, split: str):
-        self.dataset_dir, self.split = epath.Path(dataset_dir), split
+        self.dataset_dir, self.split = dataset_folder(dataset_dir), split
         builder = tfds.builder_from_directory(str(self.dataset_dir))
+        if split not in builder.info.splits:
+            raise UserError(f"{self.dataset_dir}: no split {split!r} (it has {sorted(builder.info.splits)})")
         self._source = builder.as_data_source(split=split, decoders=DECODERS)
         info = builder.info.splits[split]
         self._files = [str(self.dataset_dir / f) for f in info.filenames]

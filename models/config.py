@@ -13,6 +13,8 @@ import math
 from pathlib import Path
 from typing import Any, Literal
 
+from sp_jax.errors import UserError
+
 SUPPORTED_MODEL_TYPES = ("qwen3_vl",)
 
 DepthInput = Literal["none", "spatialbot", "depth3ch", "xyz"]
@@ -57,18 +59,18 @@ class VisionConfig:
 
     def __post_init__(self) -> None:
         if self.hidden_size % self.num_heads:
-            raise ValueError(
+            raise UserError(
                 f"vision_config: hidden_size {self.hidden_size} not divisible by num_heads {self.num_heads}"
             )
         ds = self.deepstack_visual_indexes
         if [i for i in ds if not 0 <= i < self.depth]:
-            raise ValueError(f"vision_config.deepstack_visual_indexes = {ds}: outside [0, depth={self.depth})")
+            raise UserError(f"vision_config.deepstack_visual_indexes = {ds}: outside [0, depth={self.depth})")
         if list(ds) != sorted(set(ds)):
-            raise ValueError(f"vision_config.deepstack_visual_indexes = {ds}: must be strictly increasing")
+            raise UserError(f"vision_config.deepstack_visual_indexes = {ds}: must be strictly increasing")
         if self.head_dim % 4:
-            raise ValueError(f"vision head_dim = {self.head_dim}: the 2D rope needs a multiple of 4")
+            raise UserError(f"vision head_dim = {self.head_dim}: the 2D rope needs a multiple of 4")
         if math.isqrt(self.num_position_embeddings) ** 2 != self.num_position_embeddings:
-            raise ValueError(f"vision_config.num_position_embeddings = {self.num_position_embeddings} is not a square")
+            raise UserError(f"vision_config.num_position_embeddings = {self.num_position_embeddings} is not a square")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,12 +93,12 @@ class TextConfig:
 
     def __post_init__(self) -> None:
         if self.num_attention_heads % self.num_key_value_heads:
-            raise ValueError(
+            raise UserError(
                 f"text_config: num_attention_heads {self.num_attention_heads} not a multiple of "
                 f"num_key_value_heads {self.num_key_value_heads}"
             )
         if sum(self.mrope_section) != self.head_dim // 2:
-            raise ValueError(
+            raise UserError(
                 f"text_config: mrope_section {self.mrope_section} must sum to head_dim/2 = {self.head_dim // 2}"
             )
 
@@ -122,7 +124,7 @@ class DepthConfig:
             ("positions", ("sequential", "aligned")),
         ):
             if getattr(self, field) not in allowed:
-                raise ValueError(f"depth.{field} = {getattr(self, field)!r}; expected one of {allowed}")
+                raise UserError(f"depth.{field} = {getattr(self, field)!r}; expected one of {allowed}")
 
     @property
     def enabled(self) -> bool:
@@ -166,16 +168,16 @@ class ModelConfig:
     def from_hf_dict(cls, d: dict[str, Any], source: str = "config") -> ModelConfig:
         model_type = d.get("model_type")
         if model_type not in SUPPORTED_MODEL_TYPES:
-            raise ValueError(f"{source}: model_type {model_type!r} is not a Qwen3-VL config (expected 'qwen3_vl')")
+            raise UserError(f"{source}: model_type {model_type!r} is not a Qwen3-VL config (expected 'qwen3_vl')")
         if "text_config" not in d or "vision_config" not in d:
-            raise ValueError(f"{source}: missing 'text_config' or 'vision_config'")
+            raise UserError(f"{source}: missing 'text_config' or 'vision_config'")
         t, v = d["text_config"], d["vision_config"]
         rope = t.get("rope_parameters") or t.get("rope_scaling") or {}
         rope_theta = rope.get("rope_theta", t.get("rope_theta", TextConfig.rope_theta))
         if rope.get("rope_type", "default") != "default":
-            raise ValueError(f"{source}: text rope_type {rope.get('rope_type')!r} is not supported (only 'default')")
+            raise UserError(f"{source}: text rope_type {rope.get('rope_type')!r} is not supported (only 'default')")
         if rope and not rope.get("mrope_interleaved", True):
-            raise ValueError(f"{source}: mrope_interleaved=false is Qwen2-VL style and not supported")
+            raise UserError(f"{source}: mrope_interleaved=false is Qwen2-VL style and not supported")
         vrope = v.get("rope_parameters") or {}
         tie = bool(d.get("tie_word_embeddings", t.get("tie_word_embeddings", False)))
 
@@ -216,7 +218,7 @@ class ModelConfig:
         try:
             d = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"{path}: cannot read config: {e}") from e
+            raise UserError(f"{path}: cannot read config: {e}") from e
         return cls.from_hf_dict(d, source=str(path))
 
     def to_hf_dict(self) -> dict[str, Any]:

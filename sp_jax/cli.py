@@ -1,9 +1,18 @@
-"""The `sp-jax` command: one sub-command per area, each implemented by a module's `main(argv) -> int`."""
+"""The `sp-jax` command: one sub-command per area, each implemented by a module's `main(argv) -> int`.
+
+Bad input ends in one line, `sp-jax COMMAND: error: MESSAGE`, and exit status 2: a `UserError` (sp_jax.errors) names
+the file, record, field or flag, and an OSError (a missing file, a folder without write permission) its path.
+`sp-jax --debug COMMAND ...` or `SP_JAX_DEBUG=1` shows the traceback instead. Warnings are printed as one line each.
+"""
 
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+import warnings
+
+from sp_jax.errors import UserError
 
 # Sub-command -> (module implementing `main(argv: list[str]) -> int`, one-line help).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -18,13 +27,26 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 
 def _usage() -> str:
-    lines = ["usage: sp-jax COMMAND [ARGS...]", "", "commands:"]
+    lines = ["usage: sp-jax [--debug] COMMAND [ARGS...]", "", "commands:"]
     lines += [f"  {name:<9} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "--debug (or SP_JAX_DEBUG=1): show the traceback of an input error instead of one line"]
     return "\n".join(lines)
 
 
+def _one_line(e: BaseException) -> str:
+    text = " ".join(str(e).split())
+    return text or type(e).__name__
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ARG001
+    print(f"sp-jax: warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = os.environ.get("SP_JAX_DEBUG", "") not in ("", "0")
+    while argv and argv[0] == "--debug":
+        debug, argv = True, argv[1:]
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0
@@ -33,7 +55,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sp-jax: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    previous = warnings.showwarning
+    warnings.showwarning = _show_warning
+    try:
+        return int(module.main(rest) or 0)
+    except (UserError, OSError) as e:
+        if debug:
+            raise
+        print(f"sp-jax {name}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    finally:
+        warnings.showwarning = previous
 
 
 if __name__ == "__main__":

@@ -36,12 +36,13 @@ import ml_collections
 import numpy as np
 from PIL import Image, ImageDraw
 
+from sp_jax.errors import UserError
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval import metrics as metrics_lib
 from sp_jax.eval import report as report_lib
 from sp_jax.eval.bench import Query
 from sp_jax.eval.grounding import summary as grounding_summary
-from sp_jax.train.cli import apply_overrides, load_config_file
+from sp_jax.train.cli import load_config
 
 # (section, key path, label, higher is better): the numbers the trained model must beat the baseline on.
 HEADLINE: tuple[tuple[str, str, str, bool], ...] = (
@@ -86,7 +87,7 @@ def build_data(args: argparse.Namespace, image_size: int, out: Path) -> Path:
     if marker.exists():
         done = json.loads(marker.read_text())
         if done != spec:
-            raise ValueError(f"{out} holds a different data set ({done}, asked {spec}); use a new --workdir")
+            raise UserError(f"{out} holds a different data set ({done}, asked {spec}); use a new --workdir")
         print(f"data: reusing {out}")
     else:
         argv = ["synth", "--out", str(out), "--scenes", str(args.scenes), "--bench-scenes", str(args.bench_scenes)]
@@ -419,7 +420,7 @@ def variant_configs(config: ml_collections.ConfigDict, compare: bool) -> dict[st
     if not compare:
         return {name: config}
     if name == "rgb_only":
-        raise ValueError("--compare pairs a depth config with its RGB-only twin; this config is already RGB-only")
+        raise UserError("--compare pairs a depth config with its RGB-only twin; this config is already RGB-only")
     twin = copy.deepcopy(config)
     twin.model.depth.input = "none"
     return {"depth": config, "rgb_only": twin}
@@ -428,15 +429,8 @@ def variant_configs(config: ml_collections.ConfigDict, compare: bool) -> dict[st
 def main(argv: list[str]) -> int:
     parser = _parser()
     args, rest = parser.parse_known_args(argv)
-    bad = [a for a in rest if not a.startswith("--config.")]
-    if bad:
-        parser.error(f"unrecognised arguments: {' '.join(bad)}")
-    try:
-        config = apply_overrides(load_config_file(args.config or default_config_path()), [a[2:] for a in rest])
-        configs = variant_configs(config, args.compare)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"sp-jax demo: {e}", file=sys.stderr)
-        return 2
+    config = load_config(args.config or default_config_path(), rest)
+    configs = variant_configs(config, args.compare)
     workdir = args.workdir.absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}

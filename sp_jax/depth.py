@@ -7,6 +7,7 @@ then normalised and patchified exactly like an RGB image.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Literal
 
@@ -38,6 +39,35 @@ def check_depth_mm(depth_mm: np.ndarray, name: str = "depth_mm") -> np.ndarray:
         f"{name}: dtype {depth_mm.dtype}; depth must be uint16 millimetres (convert explicitly, e.g. "
         f"np.round(metres * 1000).astype(np.uint16), so no value is silently truncated)"
     )
+
+
+# Below this fraction of valid (non-zero) pixels a depth map is almost certainly a wrong file or scale.
+MIN_VALID_FRACTION = 0.01
+
+
+class DepthWarning(UserWarning):
+    """A depth map that is readable but almost certainly not what was meant (e.g. nearly every pixel invalid)."""
+
+
+def check_depth_image(values: np.ndarray, where: str, scale_flag: str = "--depth-scale") -> None:
+    """Raise ValueError for a depth image that cannot hold millimetres: 8-bit (255 mm at most)."""
+    if values.dtype in (np.uint8, np.int8, bool):
+        raise ValueError(
+            f"{where}: an 8-bit depth image (max {int(values.max(initial=0))}); expected a 16-bit PNG in millimetres, "
+            f"or a 16-bit PNG of sensor units with {scale_flag} (mm per unit)"
+        )
+
+
+def warn_if_mostly_invalid(depth_mm: np.ndarray, where: str) -> None:
+    """Warn (DepthWarning) when fewer than MIN_VALID_FRACTION of the pixels have a depth."""
+    valid = float(np.count_nonzero(depth_mm)) / max(depth_mm.size, 1)
+    if valid < MIN_VALID_FRACTION:
+        warnings.warn(
+            f"{where}: only {100 * valid:.2f}% of the depth pixels are valid (non-zero); is this the right file and "
+            "scale?",
+            DepthWarning,
+            stacklevel=2,
+        )
 
 
 def encode_spatialbot(depth_mm: np.ndarray) -> np.ndarray:

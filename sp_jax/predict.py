@@ -31,6 +31,7 @@ from sp_jax import generate as generate_lib
 from sp_jax import hf
 from sp_jax import points as points_lib
 from sp_jax import tokenizer as tokenizer_lib
+from sp_jax.errors import UserError
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
 
 DEFAULT_MAX_NEW_TOKENS = 128
@@ -167,7 +168,8 @@ def load_rgb(path: str | Path) -> np.ndarray:
 
 
 def load_depth(path: str | Path) -> np.ndarray:
-    """A single-channel depth image (16-bit or 8-bit PNG, ...) → its integer values [H, W], unscaled."""
+    """A single-channel 16-bit depth image → its integer values [H, W], unscaled (8-bit images are refused: they
+    cannot hold millimetres; a map with almost no valid pixel warns)."""
     try:
         with Image.open(path) as im:
             if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
@@ -178,6 +180,8 @@ def load_depth(path: str | Path) -> np.ndarray:
             values = np.asarray(im)
     except OSError as e:
         raise ValueError(f"--depth: cannot read {path}: {e}") from e
+    depth_lib.check_depth_image(values, f"--depth: {path}")
+    depth_lib.warn_if_mostly_invalid(values, f"--depth: {path}")
     if values.dtype == np.uint16:
         return values
     if values.min(initial=0) < 0 or values.max(initial=0) > np.iinfo(np.uint16).max:
@@ -244,7 +248,10 @@ def main(argv: list[str] | None = None) -> int:
     rename = {"depth_mm": "--depth", "depth_scale_mm": "--depth-scale", "intrinsics": "--intrinsics"}
     rename |= {"instruction": "--instruction", "max_new_tokens": "--max-new-tokens", "rgb": "--image"}
     try:
-        # Inputs first, so a bad flag fails before the (slow) model load.
+        # Inputs (and where the outputs go) first, so a bad flag fails before the (slow) model load.
+        for flag, out in (("--json", args.json), ("--viz", args.viz)):
+            if out is not None and not Path(out).absolute().parent.is_dir():
+                raise ValueError(f"{flag}: folder {Path(out).absolute().parent} does not exist (create it first)")
         rgb = load_rgb(args.image)
         depth_mm = None if args.depth is None else _depth_to_mm(load_depth(args.depth), args.depth_scale, "depth_mm")
         intrinsics = depth_lib.check_intrinsics(args.intrinsics, "intrinsics")
@@ -258,13 +265,12 @@ def main(argv: list[str] | None = None) -> int:
             do_sample=args.sample,
             seed=args.seed,
         )
-    except (ValueError, FileNotFoundError) as e:
+    except ValueError as e:
         message = str(e)
         for name, flag in rename.items():
             if message.startswith(name + ":"):
                 message = flag + message[len(name) :]
-        print(f"sp-jax predict: error: {message}", file=sys.stderr)
-        return 2
+        raise UserError(message) from e
     print(prediction.summary())
     if args.json:
         Path(args.json).write_text(json.dumps(prediction.to_json(), indent=2) + "\n")

@@ -75,6 +75,18 @@ def load_tokenizer(path: str | Path | None = None) -> PreTrainedTokenizerBase:
     return tok
 
 
+def special_tokens(tokenizer: PreTrainedTokenizerBase) -> frozenset[str]:
+    """Every token string the tokenizer treats as a control token: its added tokens (Qwen's `<|im_end|>`, `<think>`,
+    `<tool_call>`, `<|fim_*|>`, ..., the depth tokens) and its special tokens. User text must contain none of them."""
+    added = {t.content for t in tokenizer.added_tokens_decoder.values()}
+    return frozenset(t for t in added | set(tokenizer.all_special_tokens) if t)
+
+
+def find_special_tokens(text: str, tokens: frozenset[str]) -> list[str]:
+    """The members of `tokens` that occur in `text`, sorted."""
+    return sorted(t for t in tokens if t in text)
+
+
 def save_tokenizer_files(
     out_dir: str | Path,
     tokenizer: PreTrainedTokenizerBase | None = None,

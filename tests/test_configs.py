@@ -31,24 +31,25 @@ def test_paper_recipe():
 
 
 def test_overrides_and_unknown_keys(tmp_path):
-    c = cli.load_config_file("configs/mini.py:xyz")
-    cli.apply_overrides(
-        c, ["config.optim.lr=3e-5", "config.train.stage=2", "config.data.path=/d", "config.model.vision.depth=3"]
+    c = cli.load_config(
+        "configs/mini.py:xyz",
+        ["--config.optim.lr=3e-5", "--config.train.stage=2", "--config.data.path=/d", "--config.model.vision.depth=3"],
     )
     assert (c.optim.lr, c.train.stage, c.data.path, c.model.depth.input) == (3e-5, 2, "/d", "xyz")
     assert common.model_config_from(c).vision.depth == 3
     for bad, message in [
-        ("config.train.lrr=1", "unknown config key 'config.train.lrr'"),
-        ("config.nope.x=1", "unknown config key 'config.nope'"),
-        ("config.train.stage=two", "config.train.stage=two"),
-        ("config.train=1", "is a section"),
+        ("--config.train.lrr=1", "unknown config key 'config.train.lrr'"),
+        ("--config.nope.x=1", "unknown config key 'config.nope'"),
+        ("--config.train.stage=two", "config.train.stage=two"),
+        ("--config.train=1", "config.train=1"),
     ]:
-        with pytest.raises(ValueError, match=bad.split("=")[0] if "unknown" not in message else message):
-            cli.apply_overrides(c, [bad])
+        with pytest.raises(ValueError, match=message):
+            cli.load_config("configs/mini.py:xyz", [bad])
     c.model.text = {"hiddensize": 8}
     with pytest.raises(ValueError, match=r"config.model.text: unknown field\(s\) \['hiddensize'\]"):
         common.model_config_from(c)
-    assert cli.main(["--config", "configs/mini.py", "--workdir", str(tmp_path), "--config.train.nope=1"]) == 2
+    with pytest.raises(ValueError, match="unknown config key 'config.train.nope'"):
+        cli.main(["--config", "configs/mini.py", "--workdir", str(tmp_path), "--config.train.nope=1"])
 
 
 def test_flops_match_the_spec_numbers():

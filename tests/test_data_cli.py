@@ -72,13 +72,8 @@ def test_build_detections_and_errors(tmp_path, capsys):
 
     det["frames"][0]["intrinsics"] = {"fx": 40}  # the only frame is unusable: the build stops with the reason
     (tmp_path / "det.json").write_text(json.dumps(det))
-    assert (
-        cli.main(
-            ["build", "--source", "detections", "--input", str(tmp_path / "det.json"), "--out", str(tmp_path / "bad")]
-        )
-        == 1
-    )
-    assert rep.INTRINSICS_FIELDS in capsys.readouterr().err
+    with pytest.raises(rep.NothingValidError, match=rep.INTRINSICS_FIELDS):
+        cli.main(["build", "--source", "detections", "--input", str(tmp_path / "det.json"), "--out", str(out) + "2"])
 
 
 def test_build_roboafford_json(tmp_path):

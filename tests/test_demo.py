@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sp_jax import demo
+from sp_jax import cli, demo
 from sp_jax.eval import bench as bench_lib
 
 REPO = Path(__file__).resolve().parents[1]
@@ -109,4 +109,4 @@ def test_headline_deltas_respect_direction():
 
 @pytest.mark.parametrize("argv", [["--compare", "--config.model.depth.input=none"], ["--config.no.such=1"]])
 def test_bad_arguments_exit_2(argv, tmp_path):
-    assert demo.main(["--workdir", str(tmp_path), *argv]) == 2
+    assert cli.main(["demo", "--workdir", str(tmp_path), *argv]) == 2

@@ -279,7 +279,7 @@ def test_convert_cli_round_trip(untied, tmp_path, capsys):
     )
     assert cli.main(["convert", str(src), str(tmp_path / "bf16"), "--to", "hf", "--dtype", "bfloat16"]) == 0
     assert load_file(tmp_path / "bf16" / "model.safetensors")["lm_head.weight"].dtype == np.dtype("bfloat16")
-    assert cli.main(["convert", str(tmp_path / "nowhere"), str(tmp_path / "x"), "--to", "hf"]) == 1
+    assert cli.main(["convert", str(tmp_path / "nowhere"), str(tmp_path / "x"), "--to", "hf"]) == 2
     assert "nowhere: not a folder" in capsys.readouterr().err
 
 

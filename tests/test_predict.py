@@ -20,6 +20,7 @@ from hf_reference import tiny_config
 from paths import DATA
 from PIL import Image
 
+from sp_jax import cli
 from sp_jax import predict as predict_lib
 from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.hf import checkpoint
@@ -264,7 +265,7 @@ def test_cli_bad_input(model_dir, capsys, flags, match):
     argv += ["--depth-scale", str(TUM_SCALE), "--intrinsics", "525,525,319.5,239.5", "--instruction", "x"]
     argv += flags
     try:
-        rc = predict_lib.main(argv)
+        rc = cli.main(["predict", *argv])
     except SystemExit as e:  # argparse rejects malformed flags itself
         rc = e.code
     assert rc == 2

@@ -14,10 +14,12 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from sp_jax import depth as depth_lib
 from sp_jax.data_engine import report as rep
+from sp_jax.errors import UserError
 
 
-class InputError(ValueError):
+class InputError(UserError):
     """Bad input; `reason` is one of the report's named reasons, the message names the file / field."""
 
     def __init__(self, reason: str, message: str):
@@ -113,7 +115,9 @@ def read_rgb(path: Path) -> np.ndarray:
 
 
 def read_depth(path: Path, scale_mm: float = 1.0) -> np.ndarray:
-    """A single-channel depth PNG -> uint16 [H, W] mm (value · `scale_mm`, rounded; 0 stays invalid)."""
+    """A single-channel 16-bit depth PNG -> uint16 [H, W] mm (value · `scale_mm`, rounded; 0 stays invalid).
+
+    An 8-bit image is refused (it cannot hold millimetres: 255 mm at most); a map with almost no valid pixel warns."""
     try:
         with Image.open(path) as im:
             raw = np.asarray(im)
@@ -121,10 +125,16 @@ def read_depth(path: Path, scale_mm: float = 1.0) -> np.ndarray:
         raise InputError(rep.UNREADABLE, f"{path}: cannot read depth ({e})") from e
     if raw.ndim != 2:
         raise InputError(rep.BAD_FIELD, f"{path}: depth must be a single-channel image, got shape {raw.shape}")
+    try:
+        depth_lib.check_depth_image(raw, str(path), "depth_scale_mm")
+    except ValueError as e:
+        raise InputError(rep.BAD_FIELD, str(e)) from e
     mm = np.rint(raw.astype(np.float64) * scale_mm)
     if mm.min(initial=0) < 0 or mm.max(initial=0) > 65535:
         raise InputError(rep.BAD_FIELD, f"{path}: depth · {scale_mm} leaves the uint16 millimetre range")
-    return mm.astype(np.uint16)
+    mm = mm.astype(np.uint16)
+    depth_lib.warn_if_mostly_invalid(mm, str(path))
+    return mm
 
 
 def read_mask(path: Path, threshold: float = 0.5) -> np.ndarray:

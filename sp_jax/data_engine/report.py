@@ -6,6 +6,8 @@ import collections
 import json
 from pathlib import Path
 
+from sp_jax.errors import UserError
+
 # The named reasons a build can skip something for (docs/data_formats.md explains each).
 MASK_SIZE = "mask size differs from the image"
 DEPTH_SIZE = "depth size differs from the image"
@@ -16,9 +18,10 @@ NO_DEPTH_AT_POINT = "no valid depth at a target point"
 UNREADABLE = "missing or unreadable file"
 BAD_FIELD = "malformed record"
 NO_QUERY = "no valid query could be made"
+SPECIAL_TOKENS = "text with tokenizer control tokens"
 
 
-class NothingValidError(RuntimeError):
+class NothingValidError(UserError):
     """A build in which every input was skipped."""
 
 

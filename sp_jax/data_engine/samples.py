@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +36,22 @@ def to_sample(frame: Frame, qa: QA) -> dict[str, Any]:
     }
 
 
+_SAFE_STEM = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,100}")
+
+
+def file_stem(record_id: str) -> str:
+    """A file name for `record_id` that stays inside its folder: the id itself when it is plain (letters, digits,
+    `_.-`, not starting with a dot), else the id with every other character replaced by `_` plus a hash of the id (so
+    two different ids never share a file)."""
+    if _SAFE_STEM.fullmatch(record_id) and ".." not in record_id:
+        return record_id
+    plain = re.sub(r"[^A-Za-z0-9_-]", "_", record_id)[:80].strip("_") or "id"
+    return f"{plain}-{hashlib.sha256(record_id.encode()).hexdigest()[:10]}"
+
+
 class BenchWriter:
-    """Writes `bench.jsonl` (issue 5's format) plus its images/, depth/ and masks/ files under `root`."""
+    """Writes `bench.jsonl` (issue 5's format) plus its images/, depth/ and masks/ files under `root`; the file
+    names come from `file_stem` of the frame and query ids, so every file lands under `root`."""
 
     def __init__(self, root: str | Path):
         self.root = Path(root)
@@ -44,14 +60,14 @@ class BenchWriter:
         self.records: list[dict[str, Any]] = []
 
     def add(self, frame: Frame, qas: list[QA]) -> None:
-        image, depth = f"images/{frame.id}.png", f"depth/{frame.id}.png"
+        image, depth = f"images/{file_stem(frame.id)}.png", f"depth/{file_stem(frame.id)}.png"
         bench_lib.save_depth(self.root / depth, frame.depth_mm)
         Image.fromarray(frame.rgb).save(self.root / image)
         w, h = frame.image_size
         for qa in qas:
             line: dict[str, Any] = {"id": qa.id, "kind": qa.kind}
             if qa.kind == "touchable":
-                mask = f"masks/{qa.id}.png"
+                mask = f"masks/{file_stem(qa.id)}.png"
                 bench_lib.save_mask(self.root / mask, qa.meta["mask"])
                 line |= {
                     "category": qa.meta["category"],

@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from sp_jax import depth as depth_lib
 from sp_jax import geometry
+from sp_jax.errors import UserError
 
 TOUCHABLE_CATEGORIES = ("OAP", "OAR", "SAL")  # RoboAfford-Eval's; other names are allowed and reported as given
 AIR_SUBTYPES = ("direction", "direction_offset", "body_length", "between", "between_offset")
@@ -32,7 +34,7 @@ _DIRECTION_SUBTYPES = ("direction", "direction_offset", "body_length")
 MASK_THRESHOLD = 127  # mask pixel value > 127 is valid
 
 
-class BenchError(ValueError):
+class BenchError(UserError):
     """Bad bench or prediction file; the message starts with `file:line:`."""
 
 
@@ -212,15 +214,21 @@ def parse_query(record: Any, where: str, root: Path) -> Query:
 
 def _jsonl(path: Path) -> Iterable[tuple[str, Any]]:
     """`(where, record)` per non-blank line; raises BenchError for a line that is not JSON."""
-    with path.open(encoding="utf-8") as f:
-        for n, text in enumerate(f, start=1):
-            if not text.strip():
-                continue
-            where = f"{path}:{n}"
-            try:
-                yield where, json.loads(text)
-            except json.JSONDecodeError as e:
-                raise BenchError(f"{where}: not valid JSON ({e.msg} at column {e.colno})") from None
+    try:
+        with path.open(encoding="utf-8") as f:
+            lines = list(f)
+    except OSError as e:
+        raise BenchError(f"{path}: cannot read ({e.strerror or e})") from e
+    except UnicodeDecodeError as e:
+        raise BenchError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason}); expected JSON lines") from e
+    for n, text in enumerate(lines, start=1):
+        if not text.strip():
+            continue
+        where = f"{path}:{n}"
+        try:
+            yield where, json.loads(text)
+        except json.JSONDecodeError as e:
+            raise BenchError(f"{where}: not valid JSON ({e.msg} at column {e.colno})") from None
 
 
 def load_bench(path: str | Path) -> list[Query]:
@@ -328,6 +336,10 @@ def load_depth(q: Query, field: str = "depth_ref") -> np.ndarray:
         array = np.asarray(im)
     if array.ndim != 2 or array.dtype.kind not in "ui":
         raise BenchError(f"{q.where}: field {field!r}: {path} must be a single-channel 16-bit PNG (mm), got {im.mode}")
+    try:
+        depth_lib.check_depth_image(array, f"{q.where}: field {field!r}: {path}", "a bench of millimetres")
+    except ValueError as e:
+        raise BenchError(str(e)) from e
     if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
         raise BenchError(f"{q.where}: field {field!r}: {path} has values outside uint16")
     return _check_size(array.astype(np.uint16), q, field, path)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+from sp_jax.errors import UserError
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval import metrics, report
 
@@ -52,23 +52,24 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    try:
-        if args.command == "score":
-            queries = bench_lib.load_bench(args.bench)
-            scores = metrics.score(queries, bench_lib.load_predictions(args.pred, queries), _rules(args))
-            if args.out:
-                args.out.parent.mkdir(parents=True, exist_ok=True)
-                args.out.write_text(json.dumps(scores.metrics, indent=2) + "\n")
-        else:
-            from sp_jax.eval import run  # imports tqdm and, for the model, jax
-            from sp_jax.generate import PAPER_SAMPLING, SamplingConfig
+    if args.command == "score":
+        if args.out is not None and args.out.is_dir():
+            raise UserError(f"--out {args.out}: is a folder; expected the metrics JSON file to write")
+        queries = bench_lib.load_bench(args.bench)
+        scores = metrics.score(queries, bench_lib.load_predictions(args.pred, queries), _rules(args))
+        if args.out:
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(scores.metrics, indent=2) + "\n")
+    else:
+        if args.out.exists() and not args.out.is_dir():
+            raise UserError(f"--out {args.out}: exists and is not a folder")
+        bench_lib.load_bench(args.bench)  # a bad bench fails before the (slow) model load
+        from sp_jax.eval import run  # imports tqdm and, for the model, jax
+        from sp_jax.generate import PAPER_SAMPLING, SamplingConfig
 
-            sampling = SamplingConfig(do_sample=False) if args.greedy else PAPER_SAMPLING
-            generate_fn = run.model_generate_fn(args.model, sampling, args.max_new_tokens, args.seed)
-            scores = run.run(args.bench, generate_fn, args.out, args.batch_size, _rules(args))
-            print(f"wrote {args.out / 'predictions.jsonl'}, {args.out / 'metrics.json'}, {args.out / 'report.md'}")
-    except bench_lib.BenchError as e:
-        print(f"sp-jax eval: {e}", file=sys.stderr)
-        return 2
+        sampling = SamplingConfig(do_sample=False) if args.greedy else PAPER_SAMPLING
+        generate_fn = run.model_generate_fn(args.model, sampling, args.max_new_tokens, args.seed)
+        scores = run.run(args.bench, generate_fn, args.out, args.batch_size, _rules(args))
+        print(f"wrote {args.out / 'predictions.jsonl'}, {args.out / 'metrics.json'}, {args.out / 'report.md'}")
     print(report.format_tables(scores.metrics))
     return 0

@@ -21,8 +21,6 @@ import dataclasses
 import json
 import math
 import os
-import shutil
-import tempfile
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -32,6 +30,8 @@ import numpy as np
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
+from sp_jax.errors import UserError
+from sp_jax.files import atomic_folder
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 INDEX_NAME = "model.safetensors.index.json"
@@ -207,12 +207,20 @@ def _weight_map(folder: Path) -> dict[str, Path]:
         raise FileNotFoundError(f"{folder}: no *.safetensors files and no {INDEX_NAME}")
     files: dict[str, Path] = {}
     for shard in shards:
-        with safe_open(shard, framework="numpy") as f:
+        with _open_shard(shard) as f:
             for name in f.keys():  # noqa: SIM118 (safe_open is not a mapping)
                 if name in files:
                     raise ValueError(f"tensor {name!r} appears in both {files[name].name} and {shard.name}")
                 files[name] = shard
     return files
+
+
+def _open_shard(shard: Path) -> Any:
+    """`safe_open(shard)`; a truncated or foreign file is a UserError naming it (not a raw SafetensorError)."""
+    try:
+        return safe_open(shard, framework="numpy")
+    except Exception as e:  # safetensors raises its own SafetensorError (and OSError) for a damaged file
+        raise UserError(f"{shard}: not a readable safetensors file ({e})") from e
 
 
 def _listed(names: list[str], limit: int = 8) -> str:
@@ -237,7 +245,7 @@ class _Reader:
 
     def __init__(self, files: Mapping[str, Path], stack: contextlib.ExitStack):
         self._files = files
-        self._handles = {f: stack.enter_context(safe_open(f, framework="numpy")) for f in sorted(set(files.values()))}
+        self._handles = {f: stack.enter_context(_open_shard(f)) for f in sorted(set(files.values()))}
 
     def shape(self, name: str) -> tuple[int, ...]:
         return tuple(self._handles[self._files[name]].get_slice(name).get_shape())
@@ -250,7 +258,10 @@ class _Reader:
             )
 
     def read(self, name: str) -> np.ndarray:
-        return self._handles[self._files[name]].get_tensor(name)
+        try:
+            return self._handles[self._files[name]].get_tensor(name)
+        except Exception as e:  # a header that promises more bytes than the file holds
+            raise UserError(f"{self._files[name]}: tensor {name!r} cannot be read ({e})") from e
 
 
 def _index_key(index: tuple[slice, ...], shape: tuple[int, ...]) -> tuple[tuple[int, int, int], ...]:
@@ -367,26 +378,6 @@ def _hf_tensors(specs: list[TensorSpec], params: Mapping[str, Any], dtype: Any) 
                 yield name, np.ascontiguousarray(spec.to_hf(host[i]))
 
 
-@contextlib.contextmanager
-def atomic_folder(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary sibling folder; on success it replaces `path` (the old folder is removed only after)."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
-    try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if target.exists():
-        old = target.parent / f".{target.name}.old-{os.getpid()}"
-        os.replace(target, old)
-    os.replace(tmp, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def save_hf_folder(
     config: ModelConfig,
     params: Mapping[str, Any],
@@ -447,6 +438,12 @@ def save_hf_folder(
 # --- the sp-jax folder (config.json + orbax params) -------------------------------------------------------------------
 
 
+def is_hf_folder(path: str | os.PathLike) -> bool:
+    """`path` holds an HF model: config.json and its safetensors (one file or an index)."""
+    folder = Path(path)
+    return (folder / "config.json").is_file() and any((folder / n).is_file() for n in (SINGLE_NAME, INDEX_NAME))
+
+
 def is_sp_jax_folder(path: str | os.PathLike) -> bool:
     return (Path(path) / "params").is_dir() and (Path(path) / "config.json").exists()
 
@@ -479,8 +476,14 @@ def load_sp_jax_folder(path: str | os.PathLike, shardings: Any = None) -> tuple[
     folder = Path(path)
     config = ModelConfig.from_json(folder)
     expected = {spec.path: spec.leaf_shape for spec in tensor_specs(config)}
+    params_dir = (folder / "params").absolute()
     with ocp.StandardCheckpointer() as ckptr:
-        meta = ckptr.metadata((folder / "params").absolute())
+        try:
+            meta = ckptr.metadata(params_dir)
+        except Exception as e:  # orbax/tensorstore raise many types for a damaged checkpoint
+            raise UserError(f"{params_dir}: unreadable orbax checkpoint ({type(e).__name__}: {_first_line(e)})") from e
+        if meta is None or meta.item_metadata is None:
+            raise UserError(f"{params_dir}: unreadable orbax checkpoint (no parameter metadata: truncated or damaged)")
         tree = meta.item_metadata.tree  # nested dict of ArrayMetadata (shape, dtype)
         flat = {tuple(k.key for k in kp): v for kp, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
         problems = [f"missing params/{'/'.join(p)}" for p in expected if p not in flat]
@@ -497,5 +500,12 @@ def load_sp_jax_folder(path: str | os.PathLike, shardings: Any = None) -> tuple[
         for p, shape in expected.items():
             sharding = default if shardings is None else _get_path(shardings, p, "shardings")
             _set_path(target, p, jax.ShapeDtypeStruct(shape, flat[p].dtype, sharding=sharding))
-        params = ckptr.restore((folder / "params").absolute(), target)
+        try:
+            params = ckptr.restore(params_dir, target)
+        except Exception as e:
+            raise UserError(f"{params_dir}: unreadable orbax checkpoint ({type(e).__name__}: {_first_line(e)})") from e
     return config, params
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [""])[0][:300]

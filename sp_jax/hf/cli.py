@@ -4,10 +4,12 @@ Formats (the input's is detected):
   * hf:     `config.json` + safetensors shards (+ index) + `generation_config.json`, as transformers writes them.
   * sp-jax: `config.json` (the same HF config) + `params/`, an orbax checkpoint of the canonical parameter tree
             (docs/architecture.md), restorable onto any mesh with target shardings.
-Every other file of the input folder (tokenizer, chat template, processor configs, `generation_config.json`) is copied
-to the output unchanged, so a round trip HF → sp-jax → HF gives back the same folder. `--add-tokenizer` writes the
-packaged Qwen3-VL tokenizer and processor files when the input has none. Tensors are converted one at a time; the
-output folder appears only once complete.
+OUT must be new, empty, or an earlier output of the same format (then `--overwrite` replaces it atomically); it is
+never the input, a folder holding it, or a folder inside it, and a folder with anything else in it is refused, so a
+convert never deletes what it did not write. Every other file of the input folder (tokenizer, chat template,
+processor configs, `generation_config.json`) is copied to the output unchanged, so a round trip HF → sp-jax → HF gives
+back the same folder. `--add-tokenizer` writes the packaged Qwen3-VL tokenizer and processor files when the input has
+none. Tensors are converted one at a time; the output folder appears only once complete.
 
 SpatialPoint from a plain Qwen3-VL: `--depth spatialbot|depth3ch|xyz` (with `--depth-tower`, `--depth-markers`,
 `--depth-positions`, `--no-depth-deepstack`) writes a SpatialPoint model whose depth tower is a copy of the RGB tower
@@ -21,12 +23,13 @@ import argparse
 import json
 import re
 import shutil
-import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 
+from sp_jax import files
+from sp_jax.errors import UserError
 from sp_jax.hf import checkpoint
 from sp_jax.models.config import DepthConfig
 from sp_jax.models.model import spatialpoint_from_qwen3vl
@@ -47,8 +50,9 @@ def _parser() -> argparse.ArgumentParser:
         prog="sp-jax convert", description=__doc__, formatter_class=argparse.RawTextHelpFormatter
     )
     p.add_argument("in_dir", type=Path, help="an HF Qwen3-VL folder or an sp-jax folder")
-    p.add_argument("out_dir", type=Path, help="the folder to write (replaced atomically if it exists)")
+    p.add_argument("out_dir", type=Path, help="the folder to write: new, empty, or an earlier output (--overwrite)")
     p.add_argument("--to", required=True, choices=("hf", "sp-jax"), help="output format")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT when it holds an earlier output of --to")
     p.add_argument("--dtype", default="float32", choices=("float32", "bfloat16"), help="dtype of the written tensors")
     p.add_argument("--max-shard-size", type=_size, default="5GB", help="hf output: largest safetensors shard")
     p.add_argument("--add-tokenizer", action="store_true", help="write the packaged Qwen3-VL tokenizer/processor files")
@@ -88,13 +92,15 @@ def convert(
     max_shard_bytes: int = 5 * 2**30,
     add_tokenizer: bool = False,
     depth: DepthConfig | None = None,
+    overwrite: bool = False,
 ) -> Path:
     """Convert `in_dir` (either format) into `out_dir` in format `to` ('hf' or 'sp-jax'); with `depth`, a plain
-    Qwen3-VL input becomes SpatialPoint with those switches."""
+    Qwen3-VL input becomes SpatialPoint with those switches. `out_dir` follows `files.check_output_folder`: new,
+    empty, or (with `overwrite`) an earlier output of format `to`; never the input, a parent of it or inside it."""
     if not in_dir.is_dir():
-        raise FileNotFoundError(f"{in_dir}: not a folder")
-    if out_dir.exists() and in_dir.resolve() == out_dir.resolve():
-        raise ValueError(f"{in_dir}: input and output folders must differ")
+        raise UserError(f"{in_dir}: not a folder")
+    earlier = checkpoint.is_hf_folder if to == "hf" else checkpoint.is_sp_jax_folder
+    files.check_output_folder(out_dir, "OUT", f"{to} model folder", earlier, overwrite, inputs=[in_dir])
     target = jnp.dtype(dtype)
     if checkpoint.is_sp_jax_folder(in_dir):
         config, params = checkpoint.load_sp_jax_folder(in_dir)
@@ -127,10 +133,8 @@ def main(argv: list[str]) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     depth = _depth_config(args, parser)
-    try:
-        out = convert(args.in_dir, args.out_dir, args.to, args.dtype, args.max_shard_size, args.add_tokenizer, depth)
-    except (OSError, ValueError) as e:
-        print(f"sp-jax convert: {e}", file=sys.stderr)
-        return 1
+    out = convert(
+        args.in_dir, args.out_dir, args.to, args.dtype, args.max_shard_size, args.add_tokenizer, depth, args.overwrite
+    )
     print(f"wrote {args.to} folder {out}")
     return 0

@@ -30,6 +30,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from sp_jax import sharding
 from sp_jax.configs.common import model_config_from
+from sp_jax.errors import UserError
 from sp_jax.train import checkpoint, metrics, optim
 from sp_jax.train.step import Batch, ModelFns, TrainState, init_state, make_train_step, state_shardings
 
@@ -140,14 +141,15 @@ def check_batch(micro: Batch, config: ml_collections.ConfigDict, step: int) -> N
     """Host-side checks the jitted step cannot make: static length and supervised positions per row."""
     seq_len, k = config.data.seq_len, config.data.max_answer_tokens
     if micro["input_ids"].shape[1] != seq_len:
-        raise ValueError(
+        raise UserError(
             f"step {step}: batch sequence length {micro['input_ids'].shape[1]} != config.data.seq_len {seq_len}"
         )
     counts = (np.asarray(micro["loss_mask"]) > 0).sum(axis=1)
     if counts.max(initial=0) > k:
         row = int(counts.argmax())
-        raise ValueError(
-            f"step {step}: row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k}"
+        raise UserError(
+            f"step {step}: row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k} "
+            "(raise --config.data.max_answer_tokens)"
         )
 
 
@@ -195,7 +197,7 @@ def train(
     if saved_step is not None:
         saved_stage = ckpt.saved_config(saved_step)["train"]["stage"]
         if saved_stage != stage:
-            raise ValueError(
+            raise UserError(
                 f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
                 f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
             )
@@ -331,7 +333,7 @@ def initial_params(config: ml_collections.ConfigDict, model: Model, param_sh: An
         return checkpoint.restore_params(Path(tc.init_from) / "checkpoints", target_params)
     if tc.stage == 2 and model_config_from(config).depth.enabled:
         # An RGB-only model has no stage 1; a SpatialPoint model's stage 2 must not silently start untrained.
-        raise ValueError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
+        raise UserError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
     if config.model.init:
         return pretrained_params(config.model.init, model_config_from(config), param_sh, target_params)
     init = jax.jit(lambda rng: sharding.unbox(model.init(rng)), out_shardings=param_sh)
