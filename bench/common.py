@@ -165,34 +165,13 @@ def baseline_config(tiny: bool = False):
 
     Scan over layers (the project default), no remat, f32 compute and parameters.
     """
+    from sp_jax.configs.common import tiny_model  # noqa: PLC0415
     from sp_jax.models.config import ModelConfig  # noqa: PLC0415
 
     runtime = {"scan_layers": True, "remat_policy": "none", "dtype": "float32", "param_dtype": "float32"}
     if tiny:
-        return ModelConfig().replace(
-            vision=dict(
-                depth=2,
-                hidden_size=32,
-                num_heads=2,
-                intermediate_size=64,
-                out_hidden_size=64,
-                num_position_embeddings=64,
-                deepstack_visual_indexes=(0, 1),
-            ),
-            text=dict(
-                vocab_size=151936,
-                hidden_size=64,
-                intermediate_size=128,
-                num_hidden_layers=2,
-                num_attention_heads=4,
-                num_key_value_heads=2,
-                head_dim=16,
-                mrope_section=(4, 2, 2),
-            ),
-            depth={"input": "none"},
-            runtime=runtime,
-            tie_word_embeddings=True,
-        )
+        shapes = tiny_model(width=32, vision_layers=2, text_layers=2, deepstack=(0, 1))
+        return ModelConfig().replace(**shapes, depth={"input": "none"}, runtime=runtime, tie_word_embeddings=True)
     return ModelConfig().replace(
         vision=dict(
             depth=4,
@@ -289,10 +268,11 @@ def spatialpoint_batch(
     }
 
 
-def sp_jax_train_batch(config, hf_batch: dict[str, np.ndarray]) -> dict[str, Any]:
-    """The sp-jax batch contract (docs/architecture.md) for the same samples, with loss_mask / targets from `labels`
+def sp_jax_train_batch(config, hf_batch: dict[str, np.ndarray]):
+    """The sp-jax `Batch` for the same samples, with loss_mask / targets from `labels`
     (loss_mask[t] = 1 where token t+1 is supervised, targets[t] = input_ids[t+1])."""
     from sp_jax.input_pipeline.positions import rope_index  # noqa: PLC0415
+    from sp_jax.models.batch import Batch  # noqa: PLC0415
     from sp_jax.models.vision_layout import vision_inputs  # noqa: PLC0415
 
     ids = hf_batch["input_ids"]
@@ -308,43 +288,17 @@ def sp_jax_train_batch(config, hf_batch: dict[str, np.ndarray]) -> dict[str, Any
     targets[:, :-1] = ids[:, 1:]
     loss_mask = np.zeros(ids.shape, np.float32)
     loss_mask[:, :-1] = (labels[:, 1:] != -100).astype(np.float32)
-    return {
-        "input_ids": ids.astype(np.int32),
-        "attention_mask": hf_batch["attention_mask"].astype(np.int32),
-        "positions": positions.astype(np.int32),
-        "rgb": vision_inputs(hf_batch["image_grid_thw"], config.vision, pixel_values=hf_batch["pixel_values"]),
-        "loss_mask": loss_mask,
-        "targets": targets.astype(np.int32),
-    }
+    return Batch(
+        input_ids=ids.astype(np.int32),
+        attention_mask=hf_batch["attention_mask"].astype(np.int32),
+        positions=positions.astype(np.int32),
+        rgb=vision_inputs(hf_batch["image_grid_thw"], config.vision, pixel_values=hf_batch["pixel_values"]),
+        loss_mask=loss_mask,
+        targets=targets.astype(np.int32),
+    )
 
 
 def torch_inputs(hf_batch: dict[str, np.ndarray], keys: tuple[str, ...]) -> dict[str, Any]:
     import torch  # noqa: PLC0415
 
     return {k: torch.from_numpy(np.ascontiguousarray(hf_batch[k])) for k in keys}
-
-
-# --- FLOPs (qwen3vl_spec §7.4) ----------------------------------------------------------------------------------------
-
-
-def text_forward_flops(config, tokens_per_sample: int, head_positions: int) -> dict[str, float]:
-    """Forward FLOPs of the decoder on one sample: matmuls over `tokens_per_sample`, causal attention (S/2 keys on
-    average) and the LM head at `head_positions` positions."""
-    t = config.text
-    nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
-    layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
-    s = tokens_per_sample
-    layers = s * 2 * t.num_hidden_layers * layer
-    attention = s * 4 * t.num_hidden_layers * nh * hd * (s / 2)
-    head = head_positions * 2 * t.vocab_size * h
-    return {"layers": layers, "attention": attention, "lm_head": head}
-
-
-def vision_forward_flops(config, patches: int) -> float:
-    """Forward FLOPs of the vision tower on one image of `patches` patches (spec §7.4)."""
-    v = config.vision
-    d, merged = v.hidden_size, 4 * v.hidden_size
-    per_patch = 2 * (v.depth * (4 * d * d + 2 * d * v.intermediate_size) + v.patch_dim * d)
-    per_patch += 2 * (1 + len(v.deepstack_visual_indexes)) * (merged * merged + merged * v.out_hidden_size) / 4
-    per_patch += 4 * v.depth * d * patches
-    return per_patch * patches

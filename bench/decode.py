@@ -66,14 +66,15 @@ def main(argv: list[str] | None = None) -> None:
             out["sp"] = model.generate(**np_inputs, max_new_tokens=NEW_TOKENS, eos_token_id=-1, pad_token_id=0)
 
         # The compiled loop alone, on a device-resident batch prepared once.
-        batch, deltas, _ = model._prepare(
+        batch, _ = model._prepare(
             *(np_inputs[k] for k in keys[:2]),
             np_inputs["pixel_values"],
             np_inputs["image_grid_thw"],
             np_inputs["mm_token_type_ids"],
             "left",
         )
-        dev_batch, dev_deltas, key = jax.device_put(batch), jnp.asarray(deltas), jax.random.key(0)
+        dev_deltas, key = jnp.asarray(batch.rope_deltas), jax.random.key(0)
+        dev_batch = jax.device_put(batch.replace(rope_deltas=None))
 
         def sp_jit():
             toks, n = gen.generate_jit(

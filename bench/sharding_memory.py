@@ -6,10 +6,10 @@ unsharded, for the 4B config (the Qwen3-VL-4B-Instruct config.json) and the demo
     python bench/sharding_memory.py --compile-demo   # also compile the demo train step on the mesh and read XLA's
                                                       # memory analysis (real argument + temp bytes per device)
 
-The state is the trainer's: `TrainState(step, params, opt_state)` of `sp_jax.train.step.init_state` with the stage-2
-optimiser (every parameter trainable: AdamW mu + nu, so the heaviest stage), sharded by `sp_jax.sharding`'s rules via
-`state_shardings`. Per-device bytes are the sum over leaves of the shard shape's bytes on device 0 (the shardings are
-even, so every device holds the same). The target is `per_device / (total / 8) <= 1.1`.
+The state is the trainer's: `sp_jax.train.state.state_layout` (the one setup the trainer uses) with the stage-2
+optimiser (every parameter trainable: AdamW mu + nu, so the heaviest stage), sharded by `sp_jax.sharding`'s rules.
+Per-device bytes are the sum over leaves of the shard shape's bytes on device 0 (the shardings are even, so every
+device holds the same). The target is `per_device / (total / 8) <= 1.1`.
 
 Configs: the 4B and demo models RGB-only (`depth.input='none'`) and as SpatialPoint (`*_spatialpoint`: the dual-tower
 model, a second copy of the vision tower under the same rules).
@@ -47,17 +47,12 @@ def state_memory(config, mesh_sizes: dict[str, int]) -> dict:
 
     from sp_jax import sharding  # noqa: PLC0415
     from sp_jax.configs.common import STAGE2, base_config  # noqa: PLC0415
-    from sp_jax.models.model import init_params  # noqa: PLC0415
-    from sp_jax.train import optim  # noqa: PLC0415
-    from sp_jax.train.step import init_state, state_shardings  # noqa: PLC0415
+    from sp_jax.models.adapter import build_model  # noqa: PLC0415
+    from sp_jax.train.state import state_layout  # noqa: PLC0415
 
     mesh = sharding.make_mesh(**mesh_sizes)
-    boxed = jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
-    param_sh = sharding.param_shardings(boxed, mesh)
-    abstract_params = sharding.unbox(boxed)
-    opt = optim.make_optimizer(abstract_params, dict(base_config().optim), STAGE2, total_steps=1000)
-    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), abstract_params)
-    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
+    layout = state_layout(build_model(config).init, mesh, dict(base_config().optim), STAGE2, total_steps=1000)
+    abstract_state, state_sh, abstract_params = layout.abstract, layout.shardings, layout.abstract_params
     is_sh = lambda x: isinstance(x, NamedSharding)
 
     def sums(tree, shardings):
@@ -101,35 +96,28 @@ def state_memory(config, mesh_sizes: dict[str, int]) -> dict:
 def compiled_demo_memory(config_name: str = "demo") -> dict:
     """Compile the demo train step on the fsdp-8 mesh and read XLA's per-device memory analysis."""
     import jax  # noqa: PLC0415
-    import numpy as np  # noqa: PLC0415
-    from jax.sharding import NamedSharding, PartitionSpec  # noqa: PLC0415
+    from jax.sharding import NamedSharding  # noqa: PLC0415
 
     from sp_jax import sharding  # noqa: PLC0415
     from sp_jax.configs import demo  # noqa: PLC0415
     from sp_jax.configs.common import STAGE2, model_config_from  # noqa: PLC0415
-    from sp_jax.models.model import init_params  # noqa: PLC0415
-    from sp_jax.train import optim  # noqa: PLC0415
-    from sp_jax.train.step import init_state, make_train_step, state_shardings  # noqa: PLC0415
-    from sp_jax.train.trainer import build_model  # noqa: PLC0415
+    from sp_jax.models.adapter import build_model  # noqa: PLC0415
+    from sp_jax.models.batch import stack  # noqa: PLC0415
+    from sp_jax.train.state import state_layout  # noqa: PLC0415
+    from sp_jax.train.step import make_train_step  # noqa: PLC0415
 
     c = demo.get_config("rgb_only")
     cfg = model_config_from(c)
     b = c.train.batch_size
     mesh = sharding.make_mesh(data=1, fsdp=8, tensor=1)
-    boxed = jax.eval_shape(lambda: init_params(cfg, jax.random.key(0)))
-    param_sh = sharding.param_shardings(boxed, mesh)
-    abstract_params = sharding.unbox(boxed)
-    opt = optim.make_optimizer(abstract_params, dict(c.optim), STAGE2, total_steps=1000)
-    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), abstract_params)
-    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
+    model = build_model(cfg)
+    layout = state_layout(model.init, mesh, dict(c.optim), STAGE2, total_steps=1000)
     hf_batch = common.spatialpoint_batch(cfg, b, c.data.image_size, 20, 20)
     micro = common.sp_jax_train_batch(cfg, hf_batch)
-    stacked = jax.tree.map(lambda x: np.asarray(x)[None], micro)
-    stacked_sh = jax.tree.map(
-        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
-    )
-    step = make_train_step(build_model(cfg).fns, opt, state_sh, stacked_sh, c.train.logits_chunk)
-    state_arg = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, state_sh)
+    stacked = stack([micro])
+    stacked_sh = sharding.batch_shardings(stacked, mesh, stacked=True)
+    step = make_train_step(model, layout, stacked_sh, c.train.logits_chunk)
+    state_arg = layout.target
     batch_arg = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), stacked, stacked_sh)
     mem = step.lower(state_arg, batch_arg).compile().memory_analysis()
     batch_shards = jax.tree.leaves(stacked_sh, is_leaf=lambda x: isinstance(x, NamedSharding))
@@ -138,7 +126,7 @@ def compiled_demo_memory(config_name: str = "demo") -> dict:
     )
     return {
         "batch": b,
-        "seq_len": int(micro["input_ids"].shape[1]),
+        "seq_len": int(micro.input_ids.shape[1]),
         "argument_bytes": int(mem.argument_size_in_bytes),
         "argument_bytes_minus_batch": int(mem.argument_size_in_bytes) - batch_bytes,
         "output_bytes": int(mem.output_size_in_bytes),

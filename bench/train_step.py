@@ -31,8 +31,10 @@ import common  # noqa: E402
 
 
 def flops_per_sample(config, seq_len: int, head_positions: float, patches: int) -> dict[str, float]:
-    text = common.text_forward_flops(config, seq_len, head_positions)
-    vision = common.vision_forward_flops(config, patches)
+    from sp_jax.train import metrics  # noqa: PLC0415  (jax only after the arguments are parsed)
+
+    text = metrics.text_forward_flops(config, seq_len, head_positions)
+    vision = metrics.vision_forward_flops(config.vision, patches)
     forward = sum(text.values()) + vision
     return {
         "train": 3.0 * forward,
@@ -72,14 +74,13 @@ def main(argv: list[str] | None = None) -> None:
     import jax  # noqa: PLC0415
     import numpy as np  # noqa: PLC0415
     import torch  # noqa: PLC0415
-    from jax.sharding import NamedSharding, PartitionSpec  # noqa: PLC0415
 
     from sp_jax import sharding  # noqa: PLC0415
     from sp_jax.configs.common import STAGE2, base_config  # noqa: PLC0415
-    from sp_jax.models.model import check_batch, init_params  # noqa: PLC0415
-    from sp_jax.train import optim  # noqa: PLC0415
-    from sp_jax.train.step import init_state, make_train_step, state_shardings  # noqa: PLC0415
-    from sp_jax.train.trainer import build_model  # noqa: PLC0415
+    from sp_jax.models.adapter import build_model  # noqa: PLC0415
+    from sp_jax.models.batch import stack  # noqa: PLC0415
+    from sp_jax.train.state import fresh_state, state_layout  # noqa: PLC0415
+    from sp_jax.train.step import make_train_step  # noqa: PLC0415
 
     load_before = common.loadavg()
     config = common.baseline_config(tiny)
@@ -88,28 +89,23 @@ def main(argv: list[str] | None = None) -> None:
     hf_model, params, config = common.hf_and_params(config)
     hf_batch = common.spatialpoint_batch(config, batch, image_size, instr, args.answer_tokens)
     micro = common.sp_jax_train_batch(config, hf_batch)
-    check_batch(micro, config)
-    seq_len = micro["input_ids"].shape[1]
-    supervised = float(micro["loss_mask"].sum()) / batch
+    model = build_model(config)
+    model.check_batch(micro)
+    seq_len = micro.input_ids.shape[1]
+    supervised = float(micro.loss_mask.sum()) / batch
     chunk = args.logits_chunk
-    head_rows = -(-int(micro["loss_mask"].sum()) // chunk) * chunk / batch  # computed per sample, padding included
+    head_rows = -(-int(micro.loss_mask.sum()) // chunk) * chunk / batch  # computed per sample, padding included
     patches = (image_size // config.vision.patch_size) ** 2
 
     # --- sp-jax: the project's train step, single device ------------------------------------------------------------
     optim_cfg = dict(base_config().optim)
     optim_cfg.update(lr=1e-5, warmup_frac=0.0, weight_decay=0.0, clip_norm=1.0)
     mesh = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
-    boxed = jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
-    param_sh = sharding.param_shardings(boxed, mesh)
-    opt = optim.make_optimizer(params, optim_cfg, STAGE2, total_steps=10_000)
-    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), params)
-    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
-    state = jax.jit(lambda p: init_state(p, opt), out_shardings=state_sh)(jax.device_put(params))
-    stacked = jax.tree.map(lambda x: np.asarray(x)[None], micro)  # grad_accum = 1
-    stacked_sh = jax.tree.map(
-        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
-    )
-    step_fn = make_train_step(build_model(config).fns, opt, state_sh, stacked_sh, chunk)
+    layout = state_layout(model.init, mesh, optim_cfg, STAGE2, total_steps=10_000)
+    state = fresh_state(layout, jax.device_put(params, layout.param_shardings))
+    stacked = stack([micro])  # grad_accum = 1
+    stacked_sh = sharding.batch_shardings(stacked, mesh, stacked=True)
+    step_fn = make_train_step(model, layout, stacked_sh, chunk)
     device_batch = jax.device_put(stacked, stacked_sh)
 
     holder = {"state": state, "metrics": None}

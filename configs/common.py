@@ -41,6 +41,38 @@ STAGE1_SHARED = (("visual/.*", {"lr_mult": 10.0, "name": "vision_tower"}), ("(?!
 STAGE2 = ((".*", {"lr_mult": 1.0, "name": "all"}),)
 
 
+def tiny_model(
+    width: int = 32, vision_layers: int = 2, text_layers: int = 2, deepstack: tuple[int, ...] = (0,)
+) -> dict[str, dict[str, Any]]:
+    """The one family of small Qwen3-VL shapes (the `vision` / `text` sections of `ModelConfig`), for the tests
+    (`mini.py`, tests/hf_reference.py), the CPU demo (`demo.py`, width 64) and the benches' smoke size.
+
+    Vision: D = width, 2 heads, MLP 2D, output 2D, a (width/4)² position table. Text: H = 2·width, MLP 4·width,
+    4 query / 2 KV heads of width/2, M-RoPE sections (T, H, W) = (width/8, width/16, width/16).
+    """
+    if width % 16:
+        raise ValueError(f"tiny_model: width {width} must be a multiple of 16 (the M-RoPE sections)")
+    vision = {
+        "depth": vision_layers,
+        "hidden_size": width,
+        "num_heads": 2,
+        "intermediate_size": 2 * width,
+        "out_hidden_size": 2 * width,
+        "num_position_embeddings": (width // 4) ** 2,
+        "deepstack_visual_indexes": tuple(deepstack),
+    }
+    text = {
+        "hidden_size": 2 * width,
+        "intermediate_size": 4 * width,
+        "num_hidden_layers": text_layers,
+        "num_attention_heads": 4,
+        "num_key_value_heads": 2,
+        "head_dim": width // 2,
+        "mrope_section": (width // 8, width // 16, width // 16),
+    }
+    return {"vision": vision, "text": text}
+
+
 def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.model = ml_collections.ConfigDict(

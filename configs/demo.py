@@ -11,24 +11,7 @@ from sp_jax.configs import common
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = common.base_config()
-    c.model.vision = {
-        "depth": 2,
-        "hidden_size": 64,
-        "num_heads": 2,
-        "intermediate_size": 128,
-        "out_hidden_size": 128,
-        "num_position_embeddings": 256,
-        "deepstack_visual_indexes": (0, 1),
-    }
-    c.model.text = {
-        "hidden_size": 128,
-        "intermediate_size": 256,
-        "num_hidden_layers": 4,
-        "num_attention_heads": 4,
-        "num_key_value_heads": 2,
-        "head_dim": 32,
-        "mrope_section": (8, 4, 4),
-    }
+    c.model.update(common.tiny_model(width=64, vision_layers=2, text_layers=4, deepstack=(0, 1)))
     c.model.tie_word_embeddings = True
     # Synthetic answers reach 66 supervised tokens (4 points + <|im_end|>); 48 stopped training at the first such row.
     c.data.update(seq_len=176, max_answer_tokens=80, image_size=128)

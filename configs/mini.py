@@ -9,24 +9,7 @@ from sp_jax.configs import common
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = common.base_config()
-    c.model.vision = {
-        "depth": 2,
-        "hidden_size": 32,
-        "num_heads": 2,
-        "intermediate_size": 64,
-        "out_hidden_size": 64,
-        "num_position_embeddings": 64,
-        "deepstack_visual_indexes": (0,),
-    }
-    c.model.text = {
-        "hidden_size": 64,
-        "intermediate_size": 128,
-        "num_hidden_layers": 2,
-        "num_attention_heads": 4,
-        "num_key_value_heads": 2,
-        "head_dim": 16,
-        "mrope_section": (4, 2, 2),
-    }
+    c.model.update(common.tiny_model(width=32, vision_layers=2, text_layers=2, deepstack=(0,)))
     c.model.tie_word_embeddings = True
     c.data.update(seq_len=64, max_answer_tokens=24, image_size=32)
     c.mesh.update(data=-1, fsdp=1, tensor=1)

@@ -21,6 +21,7 @@ import ml_collections
 
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.input_pipeline import tfds_builder
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 
@@ -49,7 +50,7 @@ class Collate:
             pad_token_id,
         )
 
-    def __call__(self, examples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    def __call__(self, examples: Sequence[dict[str, Any]]) -> Batch:
         return processor_lib.collate(
             examples, self.vision, self.seq_len, self.pad_patches_to, "right", pad_token_id=self.pad_token_id
         )
@@ -104,7 +105,7 @@ def make_iterator(
     data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W)), `num_workers`,
       `shuffle_seed` (used unless `seed` is given).
     batch_size: per process. Shards default to `grain.sharding.ShardByJaxProcess()`.
-    The iterator yields batch dicts (docs/architecture.md) and has `get_state()` / `set_state(state)`.
+    The iterator yields `models.batch.Batch`es and has `get_state()` / `set_state(state)`.
     """
     size = data_config.image_size
     size = (size, size) if isinstance(size, int) else tuple(size)

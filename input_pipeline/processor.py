@@ -1,7 +1,7 @@
 """Host-side preprocessing: RGB (+ depth) image, instruction, answer → model inputs (HF Qwen3-VL processor parity).
 
 `Processor.__call__` turns one sample into an *example* (unpadded numpy arrays); `collate` pads examples to static
-shapes and packs them into the batch dict of docs/architecture.md. The grain pipeline and inference share both.
+shapes and packs them into a `models.batch.Batch`. The grain pipeline and inference share both.
 
 RGB follows HF's `Qwen2VLImageProcessorPil` with the Qwen3-VL-4B preprocessor config exactly: smart-resize (or a
 fixed target size) with PIL bicubic on uint8, `x·(1/255)` in float64 → float32, `(x − mean)/std` in float32, then
@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -29,6 +30,7 @@ from sp_jax import depth as depth_lib
 from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.input_pipeline import positions as positions_lib
 from sp_jax.models import vision_layout
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 if TYPE_CHECKING:
@@ -104,7 +106,8 @@ def smart_resize(height: int, width: int, factor: int, min_pixels: int, max_pixe
     return h, w
 
 
-def _check_rgb(rgb: np.ndarray) -> np.ndarray:
+def check_rgb(rgb: np.ndarray) -> np.ndarray:
+    """`rgb` if it is a uint8 [H, W, 3] image, else a ValueError naming what it is."""
     if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         got = f"{rgb.dtype} {rgb.shape}" if isinstance(rgb, np.ndarray) else type(rgb).__name__
         raise ValueError(f"rgb: expected a uint8 [H, W, 3] image, got {got}")
@@ -134,6 +137,17 @@ class Processor:
         self._special = [t for t in self.tokenizer.all_special_tokens if t]
         mean, std = np.asarray(config.image_mean, np.float32), np.asarray(config.image_std, np.float32)
         self._mean, self._std = mean.reshape(3, 1, 1), std.reshape(3, 1, 1)
+
+    @classmethod
+    def from_folder(cls, folder: str | Path, model_config: ModelConfig) -> Processor:
+        """The processor of a model folder: its tokenizer and `preprocessor_config.json` when present, else the
+        packaged Qwen3-VL ones."""
+        folder = Path(folder)
+        has_tokenizer = (folder / "tokenizer.json").is_file() or (folder / "tokenizer_config.json").is_file()
+        tokenizer = tokenizer_lib.load_tokenizer(folder if has_tokenizer else None)
+        pre = folder / "preprocessor_config.json"
+        config = ProcessorConfig.from_hf(json.loads(pre.read_text())) if pre.is_file() else ProcessorConfig()
+        return cls(model_config, config, tokenizer)
 
     def _check_token_ids(self) -> None:
         """The model config's special ids must be the tokenizer's, or the model would read the wrong tokens."""
@@ -234,7 +248,7 @@ class Processor:
         Without `answer` the example is a generation prompt ending in `<|im_start|>assistant\\n`.
         `intrinsics` (fx, fy, cx, cy) of the input image are needed by the `xyz` depth encoding only.
         """
-        rgb = _check_rgb(rgb)
+        rgb = check_rgb(rgb)
         self._check_text(instruction, "instruction")
         if answer is not None:
             self._check_text(answer, "answer")
@@ -303,8 +317,8 @@ def collate(
     pad_patches_to: int | None = None,
     padding_side: Literal["right", "left"] = "right",
     pad_token_id: int = 151643,
-) -> dict[str, Any]:
-    """Examples → the batch dict of docs/architecture.md (static shapes when both pad sizes are given).
+) -> Batch:
+    """Examples → a `models.batch.Batch` (static shapes when both pad sizes are given).
 
     Text arrays are padded to `pad_to_length` (default: the longest example) on `padding_side` (left for
     generation, so every prompt ends at the last column); padding has attention_mask 0, positions 0, loss_mask 0 and
@@ -326,21 +340,25 @@ def collate(
     if any(has_depth) != all(has_depth):
         raise ValueError(f"examples: depth present in some examples only ({has_depth})")
     b = len(examples)
-    batch = {
-        "input_ids": np.full((b, length), pad_token_id, np.int32),
-        "attention_mask": np.zeros((b, length), np.int32),
-        "positions": np.zeros((3, b, length), np.int32),
-        "loss_mask": np.zeros((b, length), np.float32),
-        "targets": np.full((b, length), pad_token_id, np.int32),
-    }
+    input_ids = np.full((b, length), pad_token_id, np.int32)
+    attention_mask = np.zeros((b, length), np.int32)
+    positions = np.zeros((3, b, length), np.int32)
+    loss_mask = np.zeros((b, length), np.float32)
+    targets = np.full((b, length), pad_token_id, np.int32)
     for i, (e, n) in enumerate(zip(examples, lengths, strict=True)):
         cols = slice(0, n) if padding_side == "right" else slice(length - n, length)
-        batch["input_ids"][i, cols] = e["input_ids"]
-        batch["attention_mask"][i, cols] = 1
-        batch["positions"][:, i, cols] = e["positions"]
-        batch["loss_mask"][i, cols] = e["loss_mask"]
-        batch["targets"][i, cols] = e["targets"]
-    batch["rgb"] = _pack_images(examples, "rgb", vision_config, pad_patches_to)
-    if all(has_depth):
-        batch["depth"] = _pack_images(examples, "depth", vision_config, pad_patches_to)
-    return batch
+        input_ids[i, cols] = e["input_ids"]
+        attention_mask[i, cols] = 1
+        positions[:, i, cols] = e["positions"]
+        loss_mask[i, cols] = e["loss_mask"]
+        targets[i, cols] = e["targets"]
+    return Batch(
+        input_ids=input_ids,
+        attention_mask=attention_mask,
+        positions=positions,
+        rgb=_pack_images(examples, "rgb", vision_config, pad_patches_to),
+        depth=_pack_images(examples, "depth", vision_config, pad_patches_to) if all(has_depth) else None,
+        loss_mask=loss_mask,
+        targets=targets,
+        rope_deltas=np.asarray([[e["rope_delta"]] for e in examples], np.int32),
+    )

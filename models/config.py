@@ -13,6 +13,8 @@ import math
 from pathlib import Path
 from typing import Any, Literal
 
+from sp_jax.tokenizer import DEPTH_TOKENS
+
 SUPPORTED_MODEL_TYPES = ("qwen3_vl",)
 
 DepthInput = Literal["none", "spatialbot", "depth3ch", "xyz"]
@@ -110,9 +112,9 @@ class DepthConfig:
     markers: DepthMarkers = "special"
     deepstack: bool = True
     positions: DepthPositions = "sequential"
-    start_token_id: int = 151669
-    end_token_id: int = 151670
-    pad_token_id: int = 151671
+    start_token_id: int = DEPTH_TOKENS["<dpt_start>"]  # the ids `sp_jax.tokenizer` adds the depth tokens at
+    end_token_id: int = DEPTH_TOKENS["<dpt_end>"]
+    pad_token_id: int = DEPTH_TOKENS["<dpt_pad>"]
 
     def __post_init__(self) -> None:
         for field, allowed in (

@@ -10,7 +10,7 @@ Functional API, every method a pure function of `(params, inputs)`:
     last, cache = model.apply({"params": params}, batch, cache, method="prefill")  # [B, V] logits at T-1
     last, cache = model.apply({"params": params}, tokens, positions, cache, method="decode_step")  # [B], [3, B]
 
-`batch` follows docs/architecture.md: `input_ids` [B, T], `attention_mask` [B, T] (segment ids; 0 = padding),
+`batch` is a `models.batch.Batch`: `input_ids` [B, T], `attention_mask` [B, T] (segment ids; 0 = padding),
 `positions` [3, B, T] (from `input_pipeline.positions.rope_index`) and, when the batch has images, `rgb` (the dict of
 `models.vision_layout.vision_inputs`, with `pixel_values`). The vision tower's merged tokens replace the
 `<|image_pad|>` rows in flattened (B, T) order; padded patches (segment 0) give padded merged tokens at the end,
@@ -18,7 +18,7 @@ which are dropped. DeepStack features are added to the outputs of the first K de
 prefill only (`decode_step` never sees images). Prefill expects left padding (the last column is a real token of
 every row); the decode position of the n-th real token (0-based) is `n + rope_delta` on all three axes.
 
-SpatialPoint (`depth.input != "none"`): `batch["depth"]` is the same kind of dict for the encoded depth images (the
+SpatialPoint (`depth.input != "none"`): `batch.depth` is the same kind of dict for the encoded depth images (the
 encoding, the segment markers and the depth M-RoPE positions are all host side). The depth tower's merged tokens
 replace the `<dpt_pad>` rows the same way, and with `depth.deepstack` its DeepStack features are added at those rows
 alongside the RGB ones. `depth.tower = "dual"` runs a separate tower, `depth_visual/` (same tree as `visual/`,
@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import DepthConfig, ModelConfig
 from sp_jax.models.text import KVCache, TextDecoder
 from sp_jax.models.vision import VisionTower
@@ -58,48 +59,46 @@ def _merged_tokens(images: dict[str, Any] | None, config: ModelConfig) -> int:
     return int((np.asarray(images["segment_ids"]) != 0).sum()) // config.vision.merge_unit
 
 
-def check_batch(batch: dict[str, Any], config: ModelConfig) -> None:
+def check_batch(batch: Batch, config: ModelConfig) -> None:
     """Host-side (numpy) check that the image / depth pad tokens and the real merged tokens pair up one to one."""
-    ids = np.asarray(batch["input_ids"])
+    ids = np.asarray(batch.input_ids)
     if ids.ndim != 2:
-        raise ValueError(f"batch['input_ids']: expected [B, T], got shape {ids.shape}")
+        raise ValueError(f"batch.input_ids: expected [B, T], got shape {ids.shape}")
     for key, shape in (("attention_mask", ids.shape), ("positions", (3, *ids.shape))):
-        if key in batch and np.shape(batch[key]) != shape:
-            raise ValueError(f"batch[{key!r}]: shape {np.shape(batch[key])}, expected {shape}")
-    if "depth" in batch and not config.depth.enabled:
-        raise ValueError("batch['depth'] given, but the model config has depth.input = 'none' (RGB only)")
+        if np.shape(getattr(batch, key)) != shape:
+            raise ValueError(f"batch.{key}: shape {np.shape(getattr(batch, key))}, expected {shape}")
+    if batch.depth is not None and not config.depth.enabled:
+        raise ValueError("batch.depth given, but the model config has depth.input = 'none' (RGB only)")
     segments = [("<|image_pad|>", config.image_token_id, "rgb")]
     if config.depth.enabled:
         segments.append(("<dpt_pad>", config.depth.pad_token_id, "depth"))
     for token, token_id, key in segments:
         n_pads = int((ids == token_id).sum())
-        n_merged = _merged_tokens(batch.get(key), config)
+        n_merged = _merged_tokens(getattr(batch, key), config)
         if n_pads != n_merged:
             raise ValueError(
                 f"batch: {n_pads} {token} tokens (id {token_id}) in input_ids but the images of "
-                f"batch[{key!r}] give {n_merged} merged tokens"
+                f"batch.{key} give {n_merged} merged tokens"
             )
 
 
-def example_batch(config: ModelConfig) -> dict[str, Any]:
+def example_batch(config: ModelConfig) -> Batch:
     """The smallest batch that touches every parameter (one merge-block image, its depth image when depth is on,
     one text token), for `init`."""
     m = config.vision.spatial_merge_size
     grid = np.array([[1, m, m]])
     pixels = np.zeros((m * m, config.vision.patch_dim), np.float32)
     ids = [config.vision_start_token_id, config.image_token_id, config.vision_end_token_id]
-    batch: dict[str, Any] = {"rgb": vision_inputs(grid, config.vision, pixel_values=pixels)}
+    rgb = vision_inputs(grid, config.vision, pixel_values=pixels)
+    depth = None
     d = config.depth
     if d.enabled:
         ids += [d.start_token_id, d.pad_token_id, d.end_token_id]
-        batch["depth"] = vision_inputs(grid, config.vision, pixel_values=pixels)
+        depth = vision_inputs(grid, config.vision, pixel_values=pixels)
     ids = np.array([ids + [0]], np.int32)
     t = ids.shape[1]
-    return batch | {
-        "input_ids": ids,
-        "attention_mask": np.ones_like(ids),
-        "positions": np.broadcast_to(np.arange(t, dtype=np.int32), (3, 1, t)).copy(),
-    }
+    positions = np.broadcast_to(np.arange(t, dtype=np.int32), (3, 1, t)).copy()
+    return Batch(input_ids=ids, attention_mask=np.ones_like(ids), positions=positions, rgb=rgb, depth=depth)
 
 
 def depth_tower_from_rgb(params: dict[str, Any], config: ModelConfig) -> dict[str, Any]:
@@ -185,11 +184,11 @@ class SpatialPointModel(nn.Module):
                 kernel_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("embed", "vocab")),
             )
 
-    def embed(self, batch: dict[str, Any]) -> tuple[Array, tuple[Array, Array] | None]:
+    def embed(self, batch: Batch) -> tuple[Array, tuple[Array, Array] | None]:
         """Token embeddings with the image (and depth) features in place:
         ([B, T, D], DeepStack (rows [M], features [K, M, D]) of every segment that adds DeepStack features)."""
         cfg = self.config
-        ids = batch["input_ids"]
+        ids = batch.input_ids
         embeds = self.language_model.embed(ids)
         b, t, d = embeds.shape
         # (batch key, tower, placeholder id, whether its DeepStack features are added)
@@ -200,9 +199,10 @@ class SpatialPointModel(nn.Module):
         flat = embeds.reshape(b * t, d)
         stack_rows, stack_feats = [], []
         for key, tower, token_id, adds_deepstack in segments:
-            if key not in batch:
+            images = getattr(batch, key)
+            if images is None:
                 continue
-            merged, deepstack = tower(batch[key])  # [M, D], [K, M, D]
+            merged, deepstack = tower(images)  # [M, D], [K, M, D]
             rows = placeholder_rows(ids, token_id, merged.shape[0])
             flat = flat.at[rows].set(merged.astype(flat.dtype), mode="drop")
             if adds_deepstack:
@@ -214,10 +214,10 @@ class SpatialPointModel(nn.Module):
         # Segments occupy disjoint rows, so one concatenated scatter-add equals one per segment.
         return embeds, (jnp.concatenate(stack_rows), jnp.concatenate(stack_feats, axis=1))
 
-    def __call__(self, batch: dict[str, Any]) -> Array:
+    def __call__(self, batch: Batch) -> Array:
         """Hidden states [B, T, D] after the final norm (no LM head: training takes logits where it needs them)."""
         embeds, deepstack = self.embed(batch)
-        hidden, _ = self.language_model(embeds, batch["positions"], batch["attention_mask"], deepstack)
+        hidden, _ = self.language_model(embeds, batch.positions, batch.attention_mask, deepstack)
         if self.is_initializing():
             self.logits(hidden)  # creates lm_head/ too, so `init` returns the whole tree
         return hidden
@@ -228,10 +228,10 @@ class SpatialPointModel(nn.Module):
             return self.language_model.attend(hidden)
         return self.lm_head(hidden)
 
-    def prefill(self, batch: dict[str, Any], cache: KVCache) -> tuple[Array, KVCache]:
+    def prefill(self, batch: Batch, cache: KVCache) -> tuple[Array, KVCache]:
         """Runs the (left-padded) prompt into an empty `cache`; returns the last position's logits [B, V] and it."""
         embeds, deepstack = self.embed(batch)
-        hidden, cache = self.language_model(embeds, batch["positions"], batch["attention_mask"], deepstack, cache)
+        hidden, cache = self.language_model(embeds, batch.positions, batch.attention_mask, deepstack, cache)
         return self.logits(hidden[:, -1]), cache
 
     def decode_step(self, tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:

@@ -342,7 +342,7 @@ def draw_examples(scores: dict[str, metrics_lib.Scores], fig_dir: Path, per_cate
     return lines
 
 
-def write_report(
+def write_demo_report(
     workdir: Path,
     config: ml_collections.ConfigDict,
     scores: dict[str, metrics_lib.Scores],
@@ -464,7 +464,7 @@ def main(argv: list[str]) -> int:
     scores["baseline"] = score_dir(queries, base_dir / "predictions.jsonl")
     report_lib.write_report(scores["baseline"], base_dir)
     timings["total"] = time.perf_counter() - start
-    out = write_report(workdir, config, scores, dependence, timings, args)
+    out = write_demo_report(workdir, config, scores, dependence, timings, args)
     print(f"report: {workdir / 'report.md'}")
     for n, hs in out["headline"].items():
         for label, h in hs.items():

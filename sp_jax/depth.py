@@ -7,6 +7,7 @@ then normalised and patchified exactly like an RGB image.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -80,6 +81,19 @@ def encode_depth3ch(
     d = check_depth_mm(depth_mm).astype(np.float64)
     q = _quantise(d, float(min_mm), float(max_mm), "depth_range_mm")
     return np.repeat(q[..., None], 3, axis=-1)
+
+
+def units_to_mm(depth: np.ndarray, depth_scale_mm: float, name: str = "depth_mm") -> np.ndarray:
+    """Depth in sensor units → uint16 mm. Scale 1 demands uint16 mm already; otherwise integer units × scale."""
+    if not (isinstance(depth_scale_mm, int | float) and math.isfinite(depth_scale_mm) and depth_scale_mm > 0):
+        raise ValueError(f"depth_scale_mm: must be a positive number of millimetres per unit, got {depth_scale_mm!r}")
+    is_units = isinstance(depth, np.ndarray) and depth.ndim == 2 and np.issubdtype(depth.dtype, np.integer)
+    if depth_scale_mm == 1 or not is_units or depth.min(initial=0) < 0:
+        return check_depth_mm(depth, name)  # uint16 mm already, or an error naming what is wrong
+    mm = np.rint(depth.astype(np.float64) * depth_scale_mm)
+    if mm.max(initial=0) > np.iinfo(np.uint16).max:
+        raise ValueError(f"{name}: {mm.max():.0f} mm after depth_scale_mm={depth_scale_mm} does not fit uint16 mm")
+    return mm.astype(np.uint16)
 
 
 def check_intrinsics(intrinsics: Sequence[float] | np.ndarray | None, name: str = "intrinsics") -> np.ndarray:

@@ -20,6 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel
 from sp_jax.models.text import KVCache
@@ -135,7 +136,7 @@ def decode_loop(
 
 def generate(
     params: dict[str, Any],
-    batch: dict[str, Any],
+    batch: Batch,
     rope_deltas: Array,
     rng: Array,
     *,
@@ -150,8 +151,8 @@ def generate(
 
     Args:
       params: the model parameters (plain tree).
-      batch: the batch contract (`input_ids`, `attention_mask`, `positions` and optionally `rgb`); the last column
-        must be a real token of every row.
+      batch: the model inputs (`input_ids`, `attention_mask`, `positions` and optionally `rgb` / `depth`); the last
+        column must be a real token of every row.
       rope_deltas: [B, 1] from `input_pipeline.positions.rope_index`.
       rng: PRNG key for sampling.
 
@@ -159,12 +160,12 @@ def generate(
       (new tokens [B, max_new_tokens] int32, number of columns filled []), as `decode_loop`.
     """
     model = SpatialPointModel(config)
-    b, t = batch["input_ids"].shape
+    b, t = batch.input_ids.shape
     # The last new token is never fed back, so the cache needs T + max_new_tokens - 1 slots.
     cache = KVCache.init(config, b, t + max_new_tokens - 1, jnp.dtype(config.runtime.dtype))
     variables = {"params": params}
     first, cache = model.apply(variables, batch, cache, method="prefill")
-    lengths = jnp.sum(batch["attention_mask"] != 0, axis=-1).astype(jnp.int32)
+    lengths = jnp.sum(batch.attention_mask != 0, axis=-1).astype(jnp.int32)
 
     def step(tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
         return model.apply(variables, tokens, jnp.broadcast_to(positions, (3, b)), cache, method="decode_step")

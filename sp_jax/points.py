@@ -7,9 +7,11 @@ the depth in integer millimetres. The parser never raises: every string yields t
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -196,3 +198,52 @@ def from_camera(xyz: np.ndarray, image_size: tuple[int, int], intrinsics: Sequen
     u, v = to_uv(xy[:, 0], xy[:, 1], *image_size)
     z = np.rint(xyz[:, 2] * 1000.0).astype(np.int64)
     return np.stack([u, v, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One answer. `points[i]` is `(u, v, Z mm)` (Z None for a 2-tuple); `xyz_m[i]` its camera-frame point in metres
+    (OpenCV axes; NaN where Z or the intrinsics are missing); `dropped` the `(fragment, reason)` pairs the parser
+    refused."""
+
+    text: str
+    points: list[Point]
+    xyz_m: np.ndarray  # [N, 3] float64
+    dropped: list[tuple[str, str]]
+    image_size: tuple[int, int]  # (W, H) of the input image
+
+    @classmethod
+    def of_answer(cls, text: str, image_size: tuple[int, int], intrinsics: Sequence[float] | None) -> Prediction:
+        """Parse `text` and back-project its points for an image of `image_size` (W, H) with `intrinsics`."""
+        parsed = parse(text)
+        xyz = np.full((len(parsed.points), 3), np.nan)
+        with_z = [i for i, p in enumerate(parsed.points) if p[2] is not None]
+        if with_z and intrinsics is not None:
+            xyz[with_z] = to_camera([parsed.points[i] for i in with_z], image_size, intrinsics)
+        return cls(text, parsed.points, xyz, parsed.dropped, tuple(image_size))
+
+    def pixels(self) -> np.ndarray:
+        """[N, 2] (x, y) pixel coordinates of the points in the input image."""
+        if not self.points:
+            return np.zeros((0, 2))
+        uv = np.asarray([p[:2] for p in self.points], np.float64)
+        return np.stack(from_uv(uv[:, 0], uv[:, 1], *self.image_size), axis=-1)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "text": self.text,
+            "points": [list(p) for p in self.points],
+            "xyz_m": [[None if math.isnan(c) else float(c) for c in row] for row in self.xyz_m],
+            "dropped": [{"fragment": f, "reason": r} for f, r in self.dropped],
+            "image_size": list(self.image_size),
+        }
+
+    def summary(self) -> str:
+        lines = [f"answer: {self.text!r}"]
+        if not self.points:
+            lines.append("no parsable point in the answer")
+        for i, (p, xyz) in enumerate(zip(self.points, self.xyz_m, strict=True)):
+            where = "no Z (2-tuple)" if p[2] is None else f"XYZ = ({xyz[0]:+.3f}, {xyz[1]:+.3f}, {xyz[2]:.3f}) m"
+            lines.append(f"point {i}: (u, v, Z) = {p}  ->  {where}")
+        lines += [f"dropped {f!r}: {r}" for f, r in self.dropped]
+        return "\n".join(lines)

@@ -14,13 +14,15 @@ config, and `replicated_fraction` reports what that costs.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import flax.linen as nn
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from sp_jax.models.batch import Batch, batch_axes
 
 MESH_AXES = ("data", "fsdp", "tensor")
 BATCH_AXES = ("data", "fsdp")
@@ -174,15 +176,6 @@ def replicated_fraction(abstract: Any, shardings: Any) -> float:
 
 # --- batches ---------------------------------------------------------------------------------------------------------
 
-# Batch axis of each batch-contract key (docs/architecture.md); other keys (the packed vision inputs) are replicated.
-BATCH_AXIS: Mapping[str, int] = {
-    "input_ids": 0,
-    "attention_mask": 0,
-    "loss_mask": 0,
-    "targets": 0,
-    "positions": 1,
-}
-
 
 def batch_sharding(mesh: Mesh, ndim: int, batch_axis: int = 0) -> NamedSharding:
     """Sharding of an array whose `batch_axis` is split over `('data', 'fsdp')`, everything else replicated."""
@@ -191,25 +184,33 @@ def batch_sharding(mesh: Mesh, ndim: int, batch_axis: int = 0) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(*spec))
 
 
-def batch_shardings(batch: Mapping[str, Any], mesh: Mesh) -> dict[str, Any]:
-    """Shardings for a batch dict: batch-contract keys over `('data', 'fsdp')`, nested dicts (vision inputs)
-    replicated. The batch size must divide `data * fsdp` (a silent replication would hide a misconfigured run)."""
-    n = _axes_size(mesh, BATCH_AXES)
+def batch_shard_count(mesh: Mesh) -> int:
+    """How many ways a batch is split: the size of the batch mesh axes `('data', 'fsdp')`."""
+    return _axes_size(mesh, BATCH_AXES)
+
+
+def batch_shardings(batch: Batch, mesh: Mesh, stacked: bool = False) -> Batch:
+    """Shardings for a `Batch`, from its fields' `batch_axis` (models/batch.py): sequence fields split over
+    `('data', 'fsdp')`, the vision inputs replicated, absent fields None. `stacked`: the `[A, ...]` accumulation stack
+    (a replicated leading axis). The batch size must divide `data * fsdp` (a silent replication would hide a
+    misconfigured run)."""
+    n = batch_shard_count(mesh)
     replicated = NamedSharding(mesh, PartitionSpec())
     out: dict[str, Any] = {}
-    for key, value in batch.items():
-        if isinstance(value, Mapping):
-            out[key] = jax.tree.map(lambda _: replicated, dict(value))
-        elif key in BATCH_AXIS:
-            axis = BATCH_AXIS[key]
-            if value.shape[axis] % n:
-                raise ValueError(f"batch[{key!r}]: batch size {value.shape[axis]} not divisible by data*fsdp = {n}")
-            out[key] = batch_sharding(mesh, value.ndim, axis)
+    for name, axis in batch_axes().items():
+        value = getattr(batch, name)
+        if value is None:
+            out[name] = None
+        elif axis is None:
+            out[name] = jax.tree.map(lambda _: replicated, value)
         else:
-            out[key] = replicated
-    return out
+            axis += int(stacked)
+            if np.shape(value)[axis] % n:
+                raise ValueError(f"batch.{name}: batch size {np.shape(value)[axis]} not divisible by data*fsdp = {n}")
+            out[name] = batch_sharding(mesh, np.ndim(value), axis)
+    return Batch(**out)
 
 
-def shard_batch(batch: Mapping[str, Any], mesh: Mesh) -> dict[str, Any]:
+def shard_batch(batch: Batch, mesh: Mesh) -> Batch:
     """`jax.device_put` a host batch onto the mesh with `batch_shardings`."""
-    return jax.device_put(dict(batch), batch_shardings(batch, mesh))
+    return jax.device_put(batch, batch_shardings(batch, mesh))

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import transformers
 
+from sp_jax.configs.common import tiny_model
 from sp_jax.models.config import ModelConfig
 
 # Small ids for the special tokens so the tiny vocabulary can hold them.
@@ -27,31 +28,11 @@ def tiny_config(**overrides: Any) -> ModelConfig:
 
     `overrides` go through `ModelConfig.replace`, so nested dicts work: `tiny_config(vision={"depth": 4})`.
     """
+    # An 8x8 learned position grid: images both smaller and larger than it get resampled.
+    shapes = tiny_model(width=32, vision_layers=3, text_layers=3, deepstack=(0, 2))
+    shapes["text"] |= dict(vocab_size=512, max_position_embeddings=4096, bos_token_id=504, eos_token_id=505)
     config = ModelConfig().replace(
-        vision=dict(
-            depth=3,
-            hidden_size=32,
-            num_heads=2,
-            intermediate_size=64,
-            out_hidden_size=64,
-            num_position_embeddings=64,  # an 8x8 learned grid: images both smaller and larger than it get resampled
-            deepstack_visual_indexes=(0, 2),
-        ),
-        text=dict(
-            vocab_size=512,
-            hidden_size=64,
-            intermediate_size=128,
-            num_hidden_layers=3,
-            num_attention_heads=4,
-            num_key_value_heads=2,
-            head_dim=16,
-            mrope_section=(4, 2, 2),
-            max_position_embeddings=4096,
-            bos_token_id=504,
-            eos_token_id=505,
-        ),
-        depth=dict(start_token_id=506, end_token_id=507, pad_token_id=508),
-        **_TINY_TOKEN_IDS,
+        **shapes, depth=dict(start_token_id=506, end_token_id=507, pad_token_id=508), **_TINY_TOKEN_IDS
     )
     return config.replace(**overrides)
 

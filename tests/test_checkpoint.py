@@ -10,7 +10,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from sp_jax import sharding
 from sp_jax.configs import common
 from sp_jax.train import checkpoint, optim
-from sp_jax.train import step as st
+from sp_jax.train import state as st
 
 OPTIM = dict(lr=1e-2, warmup_frac=0.0, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0)
 

@@ -119,7 +119,7 @@ def test_draw_query_marks_points(bench_file, tmp_path):
 
 @pytest.mark.slow
 def test_model_adapter_end_to_end(bench_file, tmp_path):
-    """The real adapter (Processor + collate + generate_jit + decode) on a tiny random Qwen3-VL with the Qwen vocab.
+    """The real adapter (Sampler: Processor + collate + generate_jit + decode) on a tiny random Qwen3-VL (Qwen vocab).
 
     Slow (~100 s on 2 shared cores: initialising a 151936-row embedding and compiling prefill + decode).
     """
@@ -127,12 +127,11 @@ def test_model_adapter_end_to_end(bench_file, tmp_path):
     from flax import linen as nn
     from hf_reference import tiny_config
 
-    from sp_jax import tokenizer
     from sp_jax.generate import SamplingConfig
-    from sp_jax.hf.api import Model
-    from sp_jax.input_pipeline.processor import ProcessorConfig
+    from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
     from sp_jax.models.config import ModelConfig
     from sp_jax.models.model import init_params
+    from sp_jax.sampler import Sampler
 
     d = ModelConfig()  # the real Qwen3-VL token ids, so the bundled tokenizer matches
     ids = {
@@ -141,14 +140,8 @@ def test_model_adapter_end_to_end(bench_file, tmp_path):
     text = {"vocab_size": d.text.vocab_size, "bos_token_id": d.text.bos_token_id, "eos_token_id": d.text.eos_token_id}
     depth = {k: getattr(d.depth, k) for k in ("start_token_id", "end_token_id", "pad_token_id")}
     cfg = tiny_config(text=text, depth=depth, **ids)
-    model = Model(cfg, nn.unbox(init_params(cfg, jax.random.key(0))))
-    fn = run_lib.generate_fn_for(
-        model,
-        tokenizer.load_tokenizer(),
-        SamplingConfig(do_sample=False),
-        4,
-        processor_config=ProcessorConfig((64, 64)),
-    )
+    sampler = Sampler(cfg, nn.unbox(init_params(cfg, jax.random.key(0))), Processor(cfg, ProcessorConfig((64, 64))))
+    fn = run_lib.sampler_generate_fn(sampler, SamplingConfig(do_sample=False), 4)
     scores = run_lib.run(bench_file, fn, tmp_path / "out", batch_size=2)
     preds = [json.loads(line) for line in (tmp_path / "out" / "predictions.jsonl").read_text().splitlines()]
     assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"] and all(isinstance(p["text"], str) for p in preds)

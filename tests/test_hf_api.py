@@ -135,12 +135,12 @@ def test_save_pretrained_loads_in_transformers(setup, batch2, tmp_path):
 def test_shapes_are_bucketed_and_sampling_is_seeded(setup, batch2):
     config, _, _, ours = setup
     ours.logits(**batch2)
-    compiled = ours._logits_fn._cache_size()
+    compiled = ours.sampler._logits._cache_size()
     shorter = {
         k: v[:, 1:] if k in ("input_ids", "attention_mask", "mm_token_type_ids") else v for k, v in batch2.items()
     }
     ours.logits(**shorter)  # T 19 -> 18: same bucket, no new program
-    assert ours._logits_fn._cache_size() == compiled
+    assert ours.sampler._logits._cache_size() == compiled
     prompt = {k: v[1:] for k, v in batch2.items() if k in ("input_ids", "attention_mask")}  # the text-only row
     kw = dict(max_new_tokens=4, do_sample=True, temperature=1.5, top_k=50, top_p=0.9)
     a, b = ours.generate(**prompt, seed=7, **kw), ours.generate(**prompt, seed=7, **kw)

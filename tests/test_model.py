@@ -13,6 +13,7 @@ from paths import REFERENCE_4B, needs_reference_4b
 from test_text import hf_language_model_to_params
 
 from sp_jax.input_pipeline.positions import rope_index, token_types
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, check_batch, init_params
 from sp_jax.models.text import KVCache
@@ -64,12 +65,12 @@ def make_inputs(samples, config, pad_patches_to=None, pad_side="left", seed=0):
     pixels = rng.normal(size=(int(grid.prod(1).sum()), config.vision.patch_dim)).astype(np.float32)
     types = token_types(ids, config)
     positions, deltas = rope_index(ids, types, grid, attention_mask=mask, spatial_merge_size=2)
-    batch = {
-        "input_ids": ids,
-        "attention_mask": mask,
-        "positions": positions,
-        "rgb": vision_inputs(grid, config.vision, pad_patches_to=pad_patches_to, pixel_values=pixels),
-    }
+    batch = Batch(
+        input_ids=ids,
+        attention_mask=mask,
+        positions=positions,
+        rgb=vision_inputs(grid, config.vision, pad_patches_to=pad_patches_to, pixel_values=pixels),
+    )
     hf_kwargs = dict(
         input_ids=torch.from_numpy(ids).long(),
         attention_mask=torch.from_numpy(mask).long(),
@@ -126,7 +127,7 @@ def test_logits_match_hf(references, case, tied):
     ours = forward_logits(config, params, batch)
     with torch.no_grad():
         ref = hf(**hf_kwargs).logits.numpy()
-    real = batch["attention_mask"].astype(bool)
+    real = batch.attention_mask.astype(bool)
     diff = np.abs(ours[real] - ref[real]).max()
     print(f"{case} tied={config.tie_word_embeddings}: max |logits - HF| = {diff:.2e} (scale {np.abs(ref).max():.1f})")
     assert diff < 1e-4
@@ -138,25 +139,24 @@ def test_prefill_and_decode_steps_equal_the_full_forward(references):
     batch, _, deltas = make_inputs(samples, config, pad_patches_to=48)
     full = forward_logits(config, params, batch)
     new = 3  # the last 3 columns are decoded one by one, as generation would
-    prompt = {
-        **batch,
-        "input_ids": batch["input_ids"][:, :-new],
-        "attention_mask": batch["attention_mask"][:, :-new],
-        "positions": batch["positions"][:, :, :-new],
-    }
+    prompt = batch.replace(
+        input_ids=batch.input_ids[:, :-new],
+        attention_mask=batch.attention_mask[:, :-new],
+        positions=batch.positions[:, :, :-new],
+    )
     model = SpatialPointModel(config)
     prefill = jax.jit(lambda p, b, c: model.apply({"params": p}, b, c, method="prefill"))
     step = jax.jit(lambda p, t, pos, c: model.apply({"params": p}, t, pos, c, method="decode_step"))
-    cache = KVCache.init(config, batch_size=2, max_length=batch["input_ids"].shape[1] + 4)
+    cache = KVCache.init(config, batch_size=2, max_length=batch.input_ids.shape[1] + 4)
     last, cache = prefill(params, prompt, cache)
     got = [np.asarray(last)]
-    n_real = batch["attention_mask"][:, :-new].sum(1)
+    n_real = batch.attention_mask[:, :-new].sum(1)
     for i in range(new):
-        col = batch["input_ids"].shape[1] - new + i
+        col = batch.input_ids.shape[1] - new + i
         # Text after the image: its M-RoPE position is (number of real tokens before it) + rope delta on all axes.
         positions = np.broadcast_to((n_real + i + deltas[:, 0]).astype(np.int32), (3, 2))
-        np.testing.assert_array_equal(positions, batch["positions"][:, :, col])
-        last, cache = step(params, batch["input_ids"][:, col], positions, cache)
+        np.testing.assert_array_equal(positions, batch.positions[:, :, col])
+        last, cache = step(params, batch.input_ids[:, col], positions, cache)
         got.append(np.asarray(last))
     diff = np.abs(np.stack(got, 1) - full[:, -new - 1 :]).max()  # prefill's last column, then each decoded one
     print(f"prefill+decode vs full forward: max diff {diff:.2e}")
@@ -166,11 +166,11 @@ def test_prefill_and_decode_steps_equal_the_full_forward(references):
 def test_check_batch_rejects_mismatched_image_pads():
     batch, _, _ = make_inputs([[("text", 2), ("image", (4, 4)), ("text", 2)]], CONFIG, pad_patches_to=32)
     check_batch(batch, CONFIG)
-    bad = {**batch, "input_ids": np.where(batch["input_ids"] == IMG, 7, batch["input_ids"])}
+    bad = batch.replace(input_ids=np.where(batch.input_ids == IMG, 7, batch.input_ids))
     with pytest.raises(ValueError, match=r"0 <\|image_pad\|> tokens .* give 4 merged tokens"):
         check_batch(bad, CONFIG)
     with pytest.raises(ValueError, match="positions"):
-        check_batch({**batch, "positions": batch["positions"][:2]}, CONFIG)
+        check_batch(batch.replace(positions=batch.positions[:2]), CONFIG)
 
 
 @pytest.mark.parametrize("tied", [True, False])

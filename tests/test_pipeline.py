@@ -2,6 +2,7 @@
 
 import re
 
+import jax
 import ml_collections
 import numpy as np
 import pytest
@@ -50,24 +51,21 @@ def _data_config(path, workers=0):
 
 
 def _question_ids(batch, tokenizer) -> list[int]:
-    return [int(re.search(r"question (\d+)", tokenizer.decode(row)).group(1)) for row in batch["input_ids"]]
+    return [int(re.search(r"question (\d+)", tokenizer.decode(row)).group(1)) for row in batch.input_ids]
 
 
 def _assert_batches_equal(a, b):
-    assert a.keys() == b.keys()
-    for key in a:
-        if isinstance(a[key], dict):
-            _assert_batches_equal(a[key], b[key])
-        else:
-            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(path))
 
 
 def test_batches_have_static_shapes_and_match_the_processor(dataset_dir, processor):
     it, n = pipeline.make_iterator(_data_config(dataset_dir), CONFIG, batch_size=BATCH, tokenizer=processor.tokenizer)
     assert n == N_RECORDS
     batch = next(it)
-    assert batch["input_ids"].shape == (BATCH, SEQ_LEN) and batch["positions"].shape == (3, BATCH, SEQ_LEN)
-    assert batch["rgb"]["pixel_values"].shape == batch["depth"]["pixel_values"].shape == (BATCH * 4, 1536)
+    assert batch.input_ids.shape == (BATCH, SEQ_LEN) and batch.positions.shape == (3, BATCH, SEQ_LEN)
+    assert batch.rgb["pixel_values"].shape == batch.depth["pixel_values"].shape == (BATCH * 4, 1536)
     # The same records through the processor + collate directly give the same batch.
     source = tfds_builder.RecordSource(dataset_dir, "train")
     by_question = {int(source[i]["question"].split()[1]): source[i] for i in range(len(source))}

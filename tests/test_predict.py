@@ -1,8 +1,8 @@
-"""`sp-jax predict` / `sp_jax.predict.predict`.
+"""`sp-jax predict` / `Sampler.predict`.
 
 End to end: a tiny random model exported to an HF folder (with tokenizer and a small-image preprocessor config) runs
 on the real TUM RGB-D frame of ../shared/data/rgbd (skipped when absent). The answer paths (points, 2-tuples, no
-point) are checked with `ScriptedModel`, a model whose `generate` appends a fixed answer, so the parsing and
+point) are checked with `ScriptedSampler`, a sampler whose `generate` returns a fixed answer, so the parsing and
 back-projection are compared with hand-computed camera-frame points.
 """
 
@@ -20,11 +20,14 @@ from hf_reference import tiny_config
 from paths import DATA
 from PIL import Image
 
+from sp_jax import depth as depth_lib
 from sp_jax import predict as predict_lib
 from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.hf import checkpoint
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
 from sp_jax.models.model import init_params
+from sp_jax.points import Prediction
+from sp_jax.sampler import Sampler
 
 RGBD = DATA / "rgbd" / "tum"
 needs_rgbd = pytest.mark.skipif(not RGBD.is_dir(), reason="real RGB-D frames (../shared/data/rgbd) not present")
@@ -83,17 +86,18 @@ def random_params(config, seed: int = 0) -> dict:
     return jax.tree_util.tree_map_with_path(draw, shapes)
 
 
-class ScriptedModel:
-    """A model whose `generate` appends `answer` + `<|im_end|>` to the prompt; it records the inputs it got."""
+class ScriptedSampler(Sampler):
+    """A sampler whose `generate` answers `answer` + `<|im_end|>`; it records the batch and sampling it got."""
 
-    def __init__(self, config, tokenizer, answer: str):
-        self.config, self.tokenizer, self.answer = config, tokenizer, answer
+    def __init__(self, processor: Processor, answer: str):
+        super().__init__(processor.model_config, None, processor)
+        self.answer_text = answer
         self.calls: list[dict] = []
 
-    def generate(self, input_ids, **kwargs):
-        self.calls.append(dict(kwargs, input_ids=input_ids))
-        new = self.tokenizer(self.answer).input_ids + [self.config.text.eos_token_id]
-        return np.concatenate([input_ids, np.asarray([new])], axis=1)
+    def generate(self, batch, max_new_tokens, sampling, rng=None, eos_ids=None, pad_id=None):
+        self.calls.append(dict(batch=batch, sampling=sampling, rng=rng))
+        new = self.processor.tokenizer(self.answer_text).input_ids + [self.config.text.eos_token_id]
+        return np.asarray([new])
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +105,8 @@ def depth_processor(tokenizer) -> Processor:
     return Processor(real_token_config("spatialbot"), SMALL, tokenizer)
 
 
-def _scripted(tokenizer, answer: str, depth_input: str = "spatialbot") -> ScriptedModel:
-    return ScriptedModel(real_token_config(depth_input), tokenizer, answer)
+def _scripted(processor: Processor, answer: str) -> ScriptedSampler:
+    return ScriptedSampler(processor, answer)
 
 
 @needs_rgbd
@@ -110,14 +114,14 @@ def test_depth_scale_reproduces_the_derived_mm_map(tum):
     """TUM_depth_mm.png is PROVENANCE's round(value / 5) of TUM_depth.png: --depth-scale 0.2 must give it exactly."""
     _, raw = tum
     expected = predict_lib.load_depth(RGBD / "TUM_depth_mm.png")
-    np.testing.assert_array_equal(predict_lib._depth_to_mm(raw, TUM_SCALE, "depth_mm"), expected)
+    np.testing.assert_array_equal(depth_lib.units_to_mm(raw, TUM_SCALE, "depth_mm"), expected)
 
 
 @needs_rgbd
 def test_points_are_parsed_and_back_projected(tokenizer, depth_processor, tum):
     rgb, raw = tum
-    model = _scripted(tokenizer, "[(500, 500, 1000), (0, 999, 2500), (250, 100)] and (1200, 5, 7)")
-    pred = predict_lib.predict(model, rgb, raw, "Where?", TUM_K, depth_scale_mm=TUM_SCALE, processor=depth_processor)
+    model = _scripted(depth_processor, "[(500, 500, 1000), (0, 999, 2500), (250, 100)] and (1200, 5, 7)")
+    pred = model.predict(rgb, raw, "Where?", TUM_K, depth_scale_mm=TUM_SCALE)
     assert pred.points == [(500, 500, 1000), (0, 999, 2500), (250, 100, None)]
     # x = u * 640 / 1000, y = v * 480 / 1000; X = (x - cx) Z / fx, Y = (y - cy) Z / fy.
     expected = [
@@ -130,11 +134,13 @@ def test_points_are_parsed_and_back_projected(tokenizer, depth_processor, tum):
     assert pred.image_size == (640, 480)
     # The model got both segments: the depth patches are the SpatialBot encoding of the resized mm map.
     (call,) = model.calls
-    assert call["pixel_values"].shape == call["depth_pixel_values"].shape == (60, 1536)
-    np.testing.assert_array_equal(call["depth_grid_thw"], [[1, 6, 10]])
-    n_depth = int((call["input_ids"] == 151671).sum())
-    assert n_depth == int((call["input_ids"] == REAL_IDS["image_token_id"]).sum()) == 15
-    assert not call["do_sample"]
+    batch = call["batch"]
+    for images in (batch.rgb, batch.depth):  # one 6x10-patch image each (the rest is bucket padding)
+        assert images["pixel_values"].shape[1] == 1536 and (images["segment_ids"] > 0).sum() == 60
+        np.testing.assert_array_equal(images["positions"][:60].max(0) + 1, [6, 10])
+    n_depth = int((batch.input_ids == 151671).sum())
+    assert n_depth == int((batch.input_ids == REAL_IDS["image_token_id"]).sum()) == 15
+    assert not call["sampling"].do_sample
     summary = pred.summary()
     assert "point 0: (u, v, Z) = (500, 500, 1000)" in summary and "no Z (2-tuple)" in summary
 
@@ -142,25 +148,21 @@ def test_points_are_parsed_and_back_projected(tokenizer, depth_processor, tum):
 @needs_rgbd
 def test_answer_without_points_is_reported_not_raised(tokenizer, depth_processor, tum):
     rgb, raw = tum
-    model = _scripted(tokenizer, "I cannot see a mug. [(12, 34, 5")
-    pred = predict_lib.predict(model, rgb, raw, "Where?", TUM_K, depth_scale_mm=TUM_SCALE, processor=depth_processor)
+    model = _scripted(depth_processor, "I cannot see a mug. [(12, 34, 5")
+    pred = model.predict(rgb, raw, "Where?", TUM_K, depth_scale_mm=TUM_SCALE)
     assert pred.points == [] and pred.xyz_m.shape == (0, 3)
     assert "no parsable point in the answer" in pred.summary()
     assert json.loads(json.dumps(pred.to_json()))["points"] == []
 
 
-def test_paper_sampling_is_passed_to_generate(tokenizer, depth_processor):
-    model = _scripted(tokenizer, "[(1, 2, 3)]")
+def test_paper_sampling_is_passed_to_generate(depth_processor):
+    model = _scripted(depth_processor, "[(1, 2, 3)]")
     rgb, depth = np.zeros((64, 64, 3), np.uint8), np.full((64, 64), 900, np.uint16)
-    predict_lib.predict(model, rgb, depth, "x", TUM_K, processor=depth_processor, do_sample=True, seed=7)
+    model.predict(rgb, depth, "x", TUM_K, do_sample=True, seed=7)
     call = model.calls[0]
-    assert (call["do_sample"], call["temperature"], call["top_k"], call["top_p"], call["seed"]) == (
-        True,
-        0.1,
-        50,
-        0.9,
-        7,
-    )
+    s = call["sampling"]
+    assert (s.do_sample, s.temperature, s.top_k, s.top_p) == (True, 0.1, 50, 0.9)
+    np.testing.assert_array_equal(jax.random.key_data(call["rng"]), jax.random.key_data(jax.random.key(7)))
 
 
 @pytest.mark.parametrize(
@@ -195,15 +197,15 @@ def test_bad_input_names_the_argument(tokenizer, change, match):
         max_new_tokens=4,
     )
     args |= change
-    model = _scripted(tokenizer, "[(1, 2, 3)]")
+    model = _scripted(processor, "[(1, 2, 3)]")
     with pytest.raises(ValueError, match=match):
-        predict_lib.predict(model, processor=processor, **args)
+        model.predict(**args)
     assert not model.calls
 
 
 def test_viz_draws_rings_at_the_points(tmp_path):
     rgb = np.full((100, 200, 3), 40, np.uint8)
-    pred = predict_lib.answer_to_prediction("[(250, 500, 800)]", (200, 100), TUM_K)
+    pred = Prediction.of_answer("[(250, 500, 800)]", (200, 100), TUM_K)
     predict_lib.draw(rgb, pred, tmp_path / "viz.png")
     out = np.asarray(Image.open(tmp_path / "viz.png").convert("RGB")).astype(int)
     assert out.shape == rgb.shape
@@ -239,7 +241,7 @@ def test_model_predict_on_a_real_frame(model_dir, tum):
     rgb, raw = tum
     model = hf.from_pretrained(model_dir)
     assert model.config.depth.input == "spatialbot" and "depth_visual" in model.params
-    depth_mm = predict_lib._depth_to_mm(raw, TUM_SCALE, "depth_mm")
+    depth_mm = depth_lib.units_to_mm(raw, TUM_SCALE, "depth_mm")
     greedy = model.predict(rgb, depth_mm, "Point to the globe.", TUM_K, max_new_tokens=6)
     again = model.predict(rgb, raw, "Point to the globe.", TUM_K, depth_scale_mm=TUM_SCALE, max_new_tokens=6)
     assert greedy.text == again.text and greedy.image_size == (640, 480)

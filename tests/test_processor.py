@@ -200,18 +200,18 @@ def test_collate_right_and_left_padding(tok):
     b = p(*_depth_sample(1), "Point at the leftmost small red box on the table.", "[(4, 5, 6), (7, 8, 9)]")
     for side in ("right", "left"):
         batch = proc.collate([a, b], WITH_DEPTH.vision, pad_to_length=96, pad_patches_to=48, padding_side=side)
-        assert batch["input_ids"].shape == (2, 96) and batch["positions"].shape == (3, 2, 96)
+        assert batch.input_ids.shape == (2, 96) and batch.positions.shape == (3, 2, 96)
         for i, e in enumerate((a, b)):
-            real = batch["attention_mask"][i] == 1
+            real = batch.attention_mask[i] == 1
             assert real.sum() == len(e["input_ids"])
             assert real[-1] if side == "left" else real[0]
-            np.testing.assert_array_equal(batch["input_ids"][i, real], e["input_ids"])
-            np.testing.assert_array_equal(batch["positions"][:, i, real], e["positions"])
-            assert not batch["positions"][:, i, ~real].any() and not batch["loss_mask"][i, ~real].any()
+            np.testing.assert_array_equal(batch.input_ids[i, real], e["input_ids"])
+            np.testing.assert_array_equal(batch.positions[:, i, real], e["positions"])
+            assert not batch.positions[:, i, ~real].any() and not batch.loss_mask[i, ~real].any()
         for key in ("rgb", "depth"):
-            assert batch[key]["pixel_values"].shape == (48, 1536)
-            np.testing.assert_array_equal(batch[key]["segment_ids"], [1] * 16 + [2] * 16 + [0] * 16)
-            np.testing.assert_array_equal(batch[key]["pixel_values"][16:32], b[key]["pixel_values"])
+            assert getattr(batch, key)["pixel_values"].shape == (48, 1536)
+            np.testing.assert_array_equal(getattr(batch, key)["segment_ids"], [1] * 16 + [2] * 16 + [0] * 16)
+            np.testing.assert_array_equal(getattr(batch, key)["pixel_values"][16:32], b[key]["pixel_values"])
     with pytest.raises(ValueError, match="pad_to_length = 20"):
         proc.collate([a, b], WITH_DEPTH.vision, pad_to_length=20)
     with pytest.raises(ValueError, match="pad_patches_to"):

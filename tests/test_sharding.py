@@ -12,6 +12,7 @@ from paths import REFERENCE_4B, needs_reference_4b
 
 from sp_jax import sharding
 from sp_jax.hf import checkpoint
+from sp_jax.models.batch import Batch, stack
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, init_params
 
@@ -69,17 +70,21 @@ def test_4b_fits_the_replication_budget():
 
 def test_shard_batch():
     mesh = sharding.make_mesh(data=2, fsdp=2, tensor=2)
-    batch = {
-        "input_ids": np.zeros((4, 8), np.int32),
-        "positions": np.zeros((3, 4, 8), np.int32),
-        "rgb": {"segment_ids": np.zeros(16, np.int32)},
-    }
+    batch = Batch(
+        input_ids=np.zeros((4, 8), np.int32),
+        attention_mask=np.ones((4, 8), np.int32),
+        positions=np.zeros((3, 4, 8), np.int32),
+        rgb={"segment_ids": np.zeros(16, np.int32)},
+    )
     out = sharding.shard_batch(batch, mesh)
-    assert out["input_ids"].sharding.spec == PartitionSpec(("data", "fsdp"), None)
-    assert out["positions"].sharding.spec == PartitionSpec(None, ("data", "fsdp"), None)
-    assert out["rgb"]["segment_ids"].sharding.is_fully_replicated
-    with pytest.raises(ValueError, match=r"batch\['input_ids'\]: batch size 3 not divisible by data\*fsdp = 4"):
-        sharding.shard_batch({"input_ids": np.zeros((3, 8), np.int32)}, mesh)
+    assert out.input_ids.sharding.spec == PartitionSpec(("data", "fsdp"), None)
+    assert out.positions.sharding.spec == PartitionSpec(None, ("data", "fsdp"), None)
+    assert out.rgb["segment_ids"].sharding.is_fully_replicated
+    assert out.depth is None and out.loss_mask is None
+    stacked = sharding.batch_shardings(stack([batch, batch]), mesh, stacked=True)
+    assert stacked.positions.spec == PartitionSpec(None, None, ("data", "fsdp"), None)
+    with pytest.raises(ValueError, match=r"batch.input_ids: batch size 3 not divisible by data\*fsdp = 4"):
+        sharding.shard_batch(Batch(np.zeros((3, 8), np.int32), np.zeros((3, 8), np.int32), np.zeros((3, 3, 8))), mesh)
 
 
 def test_sharded_forward_with_activation_constraints_equals_unsharded():
@@ -97,11 +102,11 @@ def test_sharded_forward_with_activation_constraints_equals_unsharded():
     ids = np.random.default_rng(0).integers(0, 400, (b, t)).astype(np.int32)
     mask = np.ones((b, t), np.int32)
     mask[1, :5] = 0  # left padding in one row
-    batch = {
-        "input_ids": ids,
-        "attention_mask": mask,
-        "positions": (np.cumsum(mask, axis=1) - 1).clip(0)[None].repeat(3, 0).astype(np.int32),
-    }
+    batch = Batch(
+        input_ids=ids,
+        attention_mask=mask,
+        positions=(np.cumsum(mask, axis=1) - 1).clip(0)[None].repeat(3, 0).astype(np.int32),
+    )
     forward = jax.jit(lambda p, x: model.apply({"params": p}, model.apply({"params": p}, x), method="logits"))
     want = np.asarray(forward(params, batch))
     mesh = sharding.make_mesh(data=2, fsdp=2, tensor=2)

@@ -175,7 +175,7 @@ def test_switch_builds_runs_and_lays_out_tokens(name, tokenizer, frames, referen
     _, params = reference
     batch = batch_for(config, tokenizer, frames)
     out = logits(config, for_config(params, config), batch)
-    assert out.shape == (*batch["input_ids"].shape, 151936) and np.isfinite(out).all()
+    assert out.shape == (*batch.input_ids.shape, 151936) and np.isfinite(out).all()
 
 
 def test_depth_encodings_reach_the_depth_tower(tokenizer, frames):
@@ -220,7 +220,7 @@ def test_depth_tower_from_rgb_gives_identical_features(reference):
     assert all(a is not b and np.array_equal(a, b) for a, b in zip(rgb_leaves, depth_leaves, strict=True))
     assert depth_tower_from_rgb(params, variant("shared")) is params  # nothing to add without a dual tower
     tower = VisionTower(config)
-    inputs = example_batch(config)["rgb"] | {"pixel_values": np.random.default_rng(1).standard_normal((4, 1536))}
+    inputs = example_batch(config).rgb | {"pixel_values": np.random.default_rng(1).standard_normal((4, 1536))}
     apply = jax.jit(lambda p: tower.apply({"params": p}, inputs))
     (m_rgb, ds_rgb), (m_dep, ds_dep) = apply(copied["visual"]), apply(copied["depth_visual"])
     np.testing.assert_array_equal(m_rgb, m_dep)
@@ -248,9 +248,9 @@ def test_check_batch_pairs_depth_pads_with_depth_images(tokenizer, frames):
     config = variant("spatialbot")
     batch = batch_for(config, tokenizer, frames)
     check_batch(batch, config)
-    with pytest.raises(ValueError, match="<dpt_pad> tokens .* batch\\['depth'\\] give 0 merged tokens"):
-        check_batch({k: v for k, v in batch.items() if k != "depth"}, config)
-    with pytest.raises(ValueError, match="batch\\['depth'\\] given, but the model config has depth.input = 'none'"):
+    with pytest.raises(ValueError, match="<dpt_pad> tokens .* batch.depth give 0 merged tokens"):
+        check_batch(batch.replace(depth=None), config)
+    with pytest.raises(ValueError, match="batch.depth given, but the model config has depth.input = 'none'"):
         check_batch(batch, variant("none"))
 
 
@@ -265,14 +265,14 @@ def test_logits_equal_torch_spatialpoint(name, reference, tokenizer, frames):
     batch = collate(exs, config.vision, padding_side="left", pad_token_id=151643)
     with torch.no_grad():
         theirs = torch_spatialpoint(config, state)(
-            input_ids=torch.from_numpy(batch["input_ids"]).long(),
-            attention_mask=torch.from_numpy(batch["attention_mask"]).long(),
+            input_ids=torch.from_numpy(batch.input_ids).long(),
+            attention_mask=torch.from_numpy(batch.attention_mask).long(),
             pixel_values=torch.from_numpy(np.concatenate([e["rgb"]["pixel_values"] for e in exs])),
             image_grid_thw=torch.from_numpy(np.concatenate([e["rgb"]["grid_thw"] for e in exs])),
             depth_pixel_values=torch.from_numpy(np.concatenate([e["depth"]["pixel_values"] for e in exs])),
             depth_grid_thw=torch.from_numpy(np.concatenate([e["depth"]["grid_thw"] for e in exs])),
         ).logits.numpy()
     ours = logits(config, for_config(params, config), batch)
-    real = batch["attention_mask"].astype(bool)
+    real = batch.attention_mask.astype(bool)
     assert np.abs(theirs[real]).max() > 1.0
     np.testing.assert_allclose(ours[real], theirs[real], rtol=0, atol=1e-4)

@@ -9,11 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.sharding import NamedSharding, PartitionSpec
 
 from sp_jax import sharding
 from sp_jax.configs import common
+from sp_jax.models import batch as batch_lib
+from sp_jax.models.adapter import ModelFns
+from sp_jax.models.batch import Batch
 from sp_jax.train import metrics, optim
+from sp_jax.train import state as state_lib
 from sp_jax.train import step as st
 
 V, H, P, C = 512, 32, 4, 12  # vocab, width, patches per image, patch dim
@@ -32,8 +35,8 @@ class Toy(nn.Module):
     @nn.compact
     def __call__(self, batch):
         emb = self.param("embedding", box(nn.initializers.normal(1.0), ("vocab", "embed")), (V, H))
-        h = emb[batch["input_ids"]] + Tower(name="visual")(batch["rgb"]["pixel_values"])
-        h = h + Tower(name="depth_visual")(batch["depth"]["pixel_values"])
+        h = emb[batch.input_ids] + Tower(name="visual")(batch.rgb["pixel_values"])
+        h = h + Tower(name="depth_visual")(batch.depth["pixel_values"])
         w = self.param("mlp", box(nn.initializers.normal(0.2), ("embed", "mlp")), (H, 4 * H))
         return h + jnp.tanh(h @ w) @ w.T
 
@@ -42,7 +45,8 @@ class Toy(nn.Module):
 
 
 MODEL = Toy()
-FNS = st.ModelFns(
+FNS = ModelFns(
+    init=lambda rng: MODEL.init(rng, micro_batch(0))["params"],
     hidden=lambda p, b: MODEL.apply({"params": p}, b),
     head=lambda p: {"embedding": p["embedding"]},
     logits=lambda head, h: MODEL.apply({"params": head}, h, method=Toy.lm_head),
@@ -55,32 +59,27 @@ def micro_batch(seed, b=8, t=16):
     loss_mask = np.zeros((b, t), np.float32)
     for i in range(b):  # a different answer length per row
         loss_mask[i, t - 3 - i % 4 : t - 1] = 1
-    return {
-        "input_ids": ids,
-        "attention_mask": np.ones((b, t), np.int32),
-        "positions": np.broadcast_to(np.arange(t, dtype=np.int32), (3, b, t)).copy(),
-        "rgb": {"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
-        "depth": {"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
-        "loss_mask": loss_mask,
-        "targets": np.roll(ids, -1, axis=1),
-    }
+    return Batch(
+        input_ids=ids,
+        attention_mask=np.ones((b, t), np.int32),
+        positions=np.broadcast_to(np.arange(t, dtype=np.int32), (3, b, t)).copy(),
+        rgb={"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
+        depth={"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
+        loss_mask=loss_mask,
+        targets=np.roll(ids, -1, axis=1),
+    )
 
 
 def stack(*micros):
-    return jax.tree.map(lambda *xs: np.stack(xs), *micros)
+    return batch_lib.stack(micros)
 
 
 def setup(mesh, rules, total_steps=10):
-    b = micro_batch(0)
-    boxed = jax.eval_shape(MODEL.init, jax.random.key(0), b)["params"]
-    psh = sharding.param_shardings(boxed, mesh)
-    params = jax.jit(lambda: sharding.unbox(MODEL.init(jax.random.key(0), b))["params"], out_shardings=psh)()
-    opt = optim.make_optimizer(params, OPTIM, rules, total_steps)
-    abstract = jax.eval_shape(lambda p: st.init_state(p, opt), params)
-    ssh = st.state_shardings(abstract, psh, opt, mesh)
-    state = jax.jit(lambda p: st.init_state(p, opt), out_shardings=ssh)(params)
-    bsh = jax.tree.map(lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(b, mesh))
-    return opt, state, ssh, bsh
+    """The trainer's state setup (`sp_jax.train.state`) for the toy model, and the stack's batch shardings."""
+    layout = state_lib.state_layout(FNS.init, mesh, OPTIM, rules, total_steps)
+    state = state_lib.fresh_state(layout, state_lib.random_params(layout, FNS.init, 0))
+    bsh = sharding.batch_shardings(stack(micro_batch(0)), mesh, stacked=True)
+    return layout, state, bsh
 
 
 def host(tree):
@@ -88,9 +87,9 @@ def host(tree):
 
 
 def run_steps(mesh, rules, n=3):
-    opt, state, ssh, bsh = setup(mesh, rules)
+    layout, state, bsh = setup(mesh, rules)
     before = host(state.params)
-    fn = st.make_train_step(FNS, opt, ssh, bsh, logits_chunk=4)
+    fn = st.make_train_step(FNS, layout, bsh, logits_chunk=4)
     history = []
     for i in range(n):
         state, m = fn(state, jax.device_put(stack(micro_batch(i)), bsh))
@@ -100,8 +99,8 @@ def run_steps(mesh, rules, n=3):
 
 def test_loss_is_answer_only_cross_entropy():
     b = micro_batch(0)
-    opt, state, _, _ = setup(sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), common.STAGE2)
-    grads_fn = st.accumulated_grads(FNS, opt.trainable, chunk=4)
+    layout, state, _ = setup(sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), common.STAGE2)
+    grads_fn = st.accumulated_grads(FNS, layout.opt.trainable, chunk=4)
     _, m = grads_fn(state.params, stack(b))
     logits = np.asarray(MODEL.apply({"params": state.params}, b, method=lambda mdl, x: mdl.lm_head(mdl(x))))
     logp = (
@@ -109,8 +108,8 @@ def test_loss_is_answer_only_cross_entropy():
         - np.log(np.exp(logits - logits.max(-1, keepdims=True)).sum(-1, keepdims=True))
         - logits.max(-1)[..., None]
     )
-    nll = -np.take_along_axis(logp, b["targets"][..., None], -1)[..., 0]
-    mask = b["loss_mask"]
+    nll = -np.take_along_axis(logp, b.targets[..., None], -1)[..., 0]
+    mask = b.loss_mask
     assert float(m["loss"]) == pytest.approx((nll * mask).sum() / mask.sum(), rel=1e-5)
     assert float(m["tokens"]) == mask.sum()
 
@@ -140,12 +139,14 @@ def test_sharded_step_equals_single_device():
     batch = stack(micro_batch(0), micro_batch(1))  # grad_accum 2
     results = []
     for mesh in (sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), sharding.make_mesh(2, 2, 2)):
-        opt, state, ssh, bsh = setup(mesh, common.STAGE2)
+        layout, state, bsh = setup(mesh, common.STAGE2)
+        groups = sharding.batch_shard_count(mesh)
         grads_fn = jax.jit(
-            st.accumulated_grads(FNS, opt.trainable, st.batch_shards(bsh), chunk=4), in_shardings=(ssh.params, bsh)
+            st.accumulated_grads(FNS, layout.opt.trainable, groups, chunk=4),
+            in_shardings=(layout.shardings.params, bsh),
         )
         g, m = grads_fn(state.params, jax.device_put(batch, bsh))
-        fn = st.make_train_step(FNS, opt, ssh, bsh, logits_chunk=4)
+        fn = st.make_train_step(FNS, layout, bsh, logits_chunk=4)
         state, m2 = fn(state, jax.device_put(batch, bsh))
         results.append((host(g), metrics.to_host(m), host(state.params)))
     (g1, m1, p1), (g8, m8, p8) = results
@@ -156,17 +157,17 @@ def test_sharded_step_equals_single_device():
 
 def test_grad_accumulation_equals_one_big_batch():
     mesh = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
-    opt, state, _, _ = setup(mesh, common.STAGE2)
-    grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, chunk=4))
+    layout, state, _ = setup(mesh, common.STAGE2)
+    grads_fn = jax.jit(st.accumulated_grads(FNS, layout.opt.trainable, chunk=4))
     big = micro_batch(5, b=8)
     # Split the way the pipeline emits micro-batches: positions on axis 1, packed vision patches per sample.
     halves = [
-        {
-            **{k: big[k][lo : lo + 4] for k in ("input_ids", "attention_mask", "loss_mask", "targets")},
-            "positions": big["positions"][:, lo : lo + 4],
-            "rgb": {"pixel_values": big["rgb"]["pixel_values"][lo * P : (lo + 4) * P]},
-            "depth": {"pixel_values": big["depth"]["pixel_values"][lo * P : (lo + 4) * P]},
-        }
+        big.replace(
+            **{k: getattr(big, k)[lo : lo + 4] for k in ("input_ids", "attention_mask", "loss_mask", "targets")},
+            positions=big.positions[:, lo : lo + 4],
+            rgb={"pixel_values": big.rgb["pixel_values"][lo * P : (lo + 4) * P]},
+            depth={"pixel_values": big.depth["pixel_values"][lo * P : (lo + 4) * P]},
+        )
         for lo in (0, 4)
     ]
     g1, m1 = grads_fn(state.params, stack(big))
@@ -177,9 +178,9 @@ def test_grad_accumulation_equals_one_big_batch():
 
 def test_fsdp8_state_bytes_per_device_from_compiled_step():
     mesh = sharding.make_mesh(1, 8, 1)
-    opt, state, ssh, bsh = setup(mesh, common.STAGE2)
+    layout, state, bsh = setup(mesh, common.STAGE2)
     batch = jax.device_put(stack(micro_batch(0)), bsh)
-    compiled = st.make_train_step(FNS, opt, ssh, bsh).lower(state, batch).compile()
+    compiled = st.make_train_step(FNS, layout, bsh).lower(state, batch).compile()
     batch_bytes = sum(x.addressable_shards[0].data.nbytes for x in jax.tree.leaves(batch))
     per_device = compiled.memory_analysis().argument_size_in_bytes - batch_bytes
     unsharded = sum(x.nbytes for x in jax.tree.leaves(host(state)))

@@ -17,9 +17,12 @@ import numpy as np
 import pytest
 
 from sp_jax.configs import common, mini
+from sp_jax.eval import run as eval_run
 from sp_jax.input_pipeline import tfds_builder
+from sp_jax.models.adapter import ModelFns, build_model
+from sp_jax.models.batch import Batch
 from sp_jax.train import checkpoint, trainer
-from sp_jax.train import step as st
+from sp_jax.train.state import state_layout
 
 N_RECORDS = 8
 
@@ -66,27 +69,26 @@ class TinyLM(nn.Module):
         w = self.param(
             "kernel", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vit_patch", "vit_embed")), (1536, 8)
         )
-        h = emb[batch["input_ids"]] + jnp.tanh(batch["rgb"]["pixel_values"] @ w).mean(0)
+        h = emb[batch.input_ids] + jnp.tanh(batch.rgb["pixel_values"] @ w).mean(0)
         return h * jnp.nan if self.poison else h
 
     def logits(self, h):
         return h @ self.variables["params"]["embedding"].T
 
 
-def tiny(poison=False) -> trainer.Model:
+def tiny(poison=False) -> ModelFns:
     m = TinyLM(poison)
-    return trainer.Model(
+    return ModelFns(
         init=lambda rng: {"language_model": m.init(rng, _example())["params"]},
-        fns=st.ModelFns(
-            hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
-            head=lambda p: {"embedding": p["language_model"]["embedding"]},
-            logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
-        ),
+        hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
+        head=lambda p: {"embedding": p["language_model"]["embedding"]},
+        logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
     )
 
 
 def _example():
-    return {"input_ids": np.zeros((1, 4), np.int32), "rgb": {"pixel_values": np.zeros((4, 1536), np.float32)}}
+    ids = np.zeros((1, 4), np.int32)
+    return Batch(ids, ids, np.zeros((3, 1, 4), np.int32), rgb={"pixel_values": np.zeros((4, 1536), np.float32)})
 
 
 def read_jsonl(path):
@@ -320,11 +322,9 @@ def _stage1_init(hf_dir, mesh_shape):
     c.model.depth.update(start_token_id=506, end_token_id=507, pad_token_id=508)
     c.mesh.update(mesh_shape)
     model_cfg = common.model_config_from(c)
-    model = trainer.build_model(model_cfg)
-    mesh = sharding.make_mesh(**c.mesh)
-    boxed = jax.eval_shape(model.init, jax.random.key(0))
-    param_sh = sharding.param_shardings(boxed, mesh)
-    return model_cfg, trainer.initial_params(c, model, param_sh, sharding.unbox(boxed)), param_sh
+    model = build_model(model_cfg)
+    layout = state_layout(model.init, sharding.make_mesh(**c.mesh), c.optim, c.stage1.groups, total_steps=1)
+    return model_cfg, trainer.initial_params(c, model, layout), layout.param_shardings
 
 
 def test_stage1_starts_from_a_hf_qwen3vl_checkpoint(tmp_path):
@@ -391,7 +391,8 @@ def test_periodic_bench_evaluation_lands_in_metrics(data_path, tmp_path):
     bench.write_bench(tmp_path / "bench.jsonl", records)
     c = config(data_path, eval_every=2, eval_bench=str(tmp_path / "bench.jsonl"), ckpt_every=1000)
     c.stage2.num_steps = 3
-    result = trainer.train(c, tmp_path / "w")
+    hook = eval_run.periodic_eval_hook(c, common.model_config_from(c), tmp_path / "w")
+    result = trainer.train(c, tmp_path / "w", hooks=[hook])
 
     rows = read_jsonl(tmp_path / "w" / "metrics.jsonl")
     evals = {s: {k: v for k, v in r.items() if k.startswith("eval/")} for s, r in rows.items()}

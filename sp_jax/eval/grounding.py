@@ -44,13 +44,13 @@ def image_dependence(
 
     from sp_jax.eval.run import model_input  # noqa: PLC0415
     from sp_jax.input_pipeline import processor as processor_lib  # noqa: PLC0415
-    from sp_jax.train.step import loss_sums  # noqa: PLC0415
-    from sp_jax.train.trainer import build_model  # noqa: PLC0415
+    from sp_jax.models.adapter import build_model  # noqa: PLC0415
+    from sp_jax.train.loss import loss_sums  # noqa: PLC0415
 
     if processor_config.image_size is None:
         raise ValueError("processor_config.image_size: image dependence needs one fixed image size")
     processor = processor_lib.Processor(model_config, processor_config)
-    fns = build_model(model_config).fns
+    fns = build_model(model_config)
     sums = jax.jit(lambda p, b: loss_sums(fns, p, b, groups=1, chunk=logits_chunk))
     h, w = processor_config.image_size
     patches = (h // model_config.vision.patch_size) * (w // model_config.vision.patch_size)

@@ -1,109 +1,63 @@
 """`sp-jax eval run`: batched generation over a bench, then scoring and the report.
 
 Generation is a `GenerateFn(queries) -> texts`, so the loop, the files and the scoring do not depend on the model; the
-model side is `model_generate_fn`, a small adapter from an `hf.from_pretrained` model to that signature.
+model side is `sampler_generate_fn`, bench queries → `sp_jax.sampler.Request`s → the model's `Sampler`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+import jax
 from tqdm import tqdm
 
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval import metrics, report
 from sp_jax.eval.bench import Query
+from sp_jax.generate import PAPER_SAMPLING, SamplingConfig
+from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
+from sp_jax.models.config import ModelConfig
+from sp_jax.sampler import Request, Sampler
 
 GenerateFn = Callable[[Sequence[Query]], list[str]]
 
 
-@dataclass(frozen=True)
-class ModelInput:
-    """What a model needs for one query: RGB uint8 `[H, W, 3]`, depth uint16 mm `[H, W]` or None, the instruction."""
-
-    rgb: np.ndarray
-    depth_mm: np.ndarray | None
-    instruction: str
-    intrinsics: tuple[float, float, float, float] | None
-
-
-def model_input(q: Query) -> ModelInput:
-    """The query's model input: its image, its depth (the `depth` field, else touchable `depth_ref`), its question."""
+def model_input(q: Query, with_answer: bool = False) -> Request:
+    """The query as a model request: its image, its depth (the `depth` field, else touchable `depth_ref`), its
+    question and intrinsics, and (`with_answer`, for teacher forcing) its reference answer."""
     field = "depth" if q.depth is not None else "depth_ref"
     depth = bench_lib.load_depth(q, field) if q.model_depth is not None else None
-    return ModelInput(bench_lib.load_image(q), depth, q.question, q.intrinsics)
+    return Request(bench_lib.load_image(q), depth, q.question, q.intrinsics, q.answer if with_answer else None)
 
 
-def model_generate_fn(
-    model_dir: str | Path, sampling: Any, max_new_tokens: int, seed: int = 0, processor_config: Any = None
-) -> GenerateFn:
-    """`hf.from_pretrained(model_dir)` with the folder's tokenizer (else the bundled Qwen3 one) -> `generate_fn_for`."""
-    from sp_jax import hf, tokenizer  # the model stack is only needed here, not for scoring
-
-    model = hf.from_pretrained(model_dir)
-    has_tokenizer = any((Path(model_dir) / f).is_file() for f in ("tokenizer.json", "tokenizer_config.json"))
-    tok = tokenizer.load_tokenizer(model_dir if has_tokenizer else None)
-    return generate_fn_for(model, tok, sampling, max_new_tokens, seed, processor_config)
-
-
-def generate_fn_for(
-    model: Any, tok: Any, sampling: Any, max_new_tokens: int, seed: int = 0, processor_config: Any = None
-) -> GenerateFn:
-    """Adapter from an `hf.Model` to a GenerateFn: the input pipeline's `Processor` + left-padded `collate` + the
-    jitted decode loop (`generate.generate_jit`), decoded with `tok` (special tokens skipped).
-
-    Depth goes to the model only when its config has a depth input; an RGB-only model ignores the bench's depth.
-    Shapes are bucketed (`hf.api.bucket`) so batches reuse compiled programs.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    from sp_jax import generate as gen
-    from sp_jax.hf.api import bucket
-    from sp_jax.input_pipeline import processor as proc
-
-    processor = proc.Processor(model.config, processor_config or proc.ProcessorConfig(), tok)
-    eos = model.generation_config.get("eos_token_id", model.config.text.eos_token_id)
-    eos_ids = tuple(int(e) for e in (eos if isinstance(eos, list | tuple) else [eos]))
-    pad_id = int(model.generation_config.get("pad_token_id", processor.pad_id))
+def sampler_generate_fn(sampler: Sampler, sampling: SamplingConfig, max_new_tokens: int, seed: int = 0) -> GenerateFn:
+    """A GenerateFn over `sampler`: each call is one left-padded batch of the queries' requests, decoded with the
+    model's tokenizer (special tokens skipped); a fresh sampling key per call, reproducible from `seed`."""
     key = [jax.random.key(seed)]
 
     def generate(queries: Sequence[Query]) -> list[str]:
-        examples = []
-        for q in queries:
-            x = model_input(q)
-            depth = x.depth_mm if processor.depth_enabled else None
-            examples.append(processor(x.rgb, depth, x.instruction, intrinsics=x.intrinsics))
-        n_patches = sum(len(e["rgb"]["pixel_values"]) for e in examples)
-        batch = proc.collate(
-            examples,
-            model.config.vision,
-            pad_to_length=bucket(max(len(e["input_ids"]) for e in examples)),
-            pad_patches_to=bucket(n_patches),
-            padding_side="left",
-            pad_token_id=processor.pad_id,
-        )
-        batch = {k: batch[k] for k in ("input_ids", "attention_mask", "positions", "rgb", "depth") if k in batch}
-        deltas = jnp.asarray([[e["rope_delta"]] for e in examples], jnp.int32)
-        key[0], sub = jax.random.split(key[0])  # a fresh sampling key per batch, reproducible from `seed`
-        tokens, length = gen.generate_jit(
-            model.params,
-            jax.device_put(batch),
-            deltas,
-            sub,
-            config=model.config,
-            max_new_tokens=max_new_tokens,
-            eos_ids=eos_ids,
-            pad_id=pad_id,
-            sampling=sampling,
-        )
-        return tok.batch_decode(np.asarray(tokens)[:, : int(length)], skip_special_tokens=True)
+        key[0], sub = jax.random.split(key[0])
+        batch = sampler.batch([model_input(q) for q in queries])
+        return sampler.decode(sampler.generate(batch, max_new_tokens, sampling, sub))
 
     return generate
+
+
+def model_generate_fn(
+    model_dir: str | Path,
+    sampling: SamplingConfig,
+    max_new_tokens: int,
+    seed: int = 0,
+    processor_config: ProcessorConfig | None = None,
+) -> GenerateFn:
+    """`sampler_generate_fn` for the model of an HF / sp-jax folder; `processor_config` replaces the folder's
+    preprocessing (its tokenizer stays)."""
+    sampler = Sampler.from_folder(model_dir)
+    if processor_config is not None:
+        sampler = sampler.with_processor(Processor(sampler.config, processor_config, sampler.processor.tokenizer))
+    return sampler_generate_fn(sampler, sampling, max_new_tokens, seed)
 
 
 def generate_predictions(queries: Sequence[Query], generate_fn: GenerateFn, batch_size: int) -> dict[str, str]:
@@ -138,3 +92,25 @@ def run(
     scores = metrics.score(queries, predictions, rules)
     report.write_report(scores, out)
     return scores
+
+
+def periodic_eval_hook(
+    config: Any, model_config: ModelConfig, workdir: str | Path
+) -> Callable[[int, Any], dict[str, float]]:
+    """The trainer's periodic evaluation (`train(..., hooks=[...])`): generation on `config.train.eval_bench` with
+    the current parameters (paper sampling), scored; predictions and reports go to `workdir/eval/step_N/`, the
+    numeric metrics to metrics.jsonl as `eval/...`."""
+    processor = Processor(model_config)
+
+    def flatten(prefix: str, tree: Any) -> dict[str, float]:
+        if isinstance(tree, dict):
+            return {k: v for key, sub in tree.items() for k, v in flatten(f"{prefix}/{key}", sub).items()}
+        return {prefix: float(tree)} if isinstance(tree, int | float) and not isinstance(tree, bool) else {}
+
+    def hook(step: int, state: Any) -> dict[str, float]:
+        sampler = Sampler(model_config, state.params, processor)
+        generate = sampler_generate_fn(sampler, PAPER_SAMPLING, config.data.max_answer_tokens, config.train.seed)
+        scores = run(config.train.eval_bench, generate, Path(workdir) / "eval" / f"step_{step}")
+        return flatten("eval", scores.metrics)
+
+    return hook

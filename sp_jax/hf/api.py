@@ -22,7 +22,6 @@ column to be real), the patches to a bucket of whole merge blocks; the padding i
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -32,26 +31,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from sp_jax import generate as gen
-from sp_jax import predict as predict_lib
-from sp_jax import sharding
+from sp_jax import points as points_lib
 from sp_jax.hf import checkpoint
 from sp_jax.input_pipeline.positions import rope_index, token_types
 from sp_jax.input_pipeline.processor import Processor
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
-from sp_jax.models.model import SpatialPointModel, init_params
 from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
-
-
-def bucket(n: int, minimum: int = 16) -> int:
-    """Round `n` up to a compile bucket: 4 buckets per power of two (<= 25% padding), at least `minimum`."""
-    if n <= minimum:
-        return minimum
-    step = 2 ** max(n.bit_length() - 3, 0)
-    return -(-n // step) * step
+from sp_jax.sampler import Sampler, bucket, load_folder
 
 
 class Model:
-    """Parameters + config of one Qwen3-VL model, with HF-style `logits` / `generate` / `save_pretrained`."""
+    """One Qwen3-VL / SpatialPoint model with HF-style `logits` / `generate` / `save_pretrained` (and `predict`),
+    over its `Sampler`."""
 
     def __init__(
         self,
@@ -61,16 +53,25 @@ class Model:
         mesh: jax.sharding.Mesh | None = None,
         folder: str | os.PathLike | None = None,
     ):
-        self.config = config
-        self.folder = None if folder is None else Path(folder)  # its tokenizer / processor files serve `predict`
-        self._processor = None
-        self.params = params
-        self.generation_config = dict(generation_config or checkpoint.generation_config_dict(config))
-        self.mesh = mesh
-        module = SpatialPointModel(config)
-        self._logits_fn = jax.jit(
-            lambda p, batch: module.apply({"params": p}, module.apply({"params": p}, batch), method="logits")
-        )
+        self.sampler = Sampler(config, params, None, generation_config, mesh, folder)
+
+    @property
+    def config(self) -> ModelConfig:
+        return self.sampler.config
+
+    @property
+    def params(self) -> dict[str, Any]:
+        return self.sampler.params
+
+    @property
+    def generation_config(self) -> dict[str, Any]:
+        return self.sampler.generation_config
+
+    @property
+    def processor(self) -> Processor:
+        """The host preprocessing for this model: the folder's tokenizer and `preprocessor_config.json` when it has
+        them, else the packaged Qwen3-VL ones."""
+        return self.sampler.processor
 
     # --- host-side inputs ------------------------------------------------------------------------------------------
 
@@ -84,8 +85,8 @@ class Model:
         pad_side: str,
         depth_pixel_values: Any = None,
         depth_grid_thw: Any = None,
-    ) -> tuple[dict[str, Any], np.ndarray, int]:
-        """→ (batch with bucketed T and patches, rope deltas [B, 1], number of columns added on `pad_side`)."""
+    ) -> tuple[Batch, int]:
+        """→ (batch with bucketed T and patches and the rope deltas, number of columns added on `pad_side`)."""
         cfg = self.config
         ids = np.asarray(input_ids)
         if ids.ndim != 2 or not np.issubdtype(ids.dtype, np.integer):
@@ -156,19 +157,18 @@ class Model:
         b, t = ids.shape
         extra = bucket(t) - t
         pad = [(0, 0), (extra, 0)] if pad_side == "left" else [(0, 0), (0, extra)]
-        batch: dict[str, Any] = {
-            "input_ids": np.pad(ids.astype(np.int32), pad, constant_values=cfg.text.bos_token_id),
-            "attention_mask": np.pad(mask.astype(np.int32), pad),
-            "positions": np.pad(positions, [(0, 0), *pad]),
+        vision = {
+            key: vision_inputs(grids[key], cfg.vision, pad_patches_to=bucket(len(pixels)), pixel_values=pixels)
+            for key, pixels in images.items()
         }
-        for key, pixels in images.items():
-            batch[key] = vision_inputs(grids[key], cfg.vision, pad_patches_to=bucket(len(pixels)), pixel_values=pixels)
-        return batch, deltas, extra
-
-    def _put(self, batch: dict[str, Any]) -> dict[str, Any]:
-        if self.mesh is None:
-            return jax.device_put(batch)
-        return jax.device_put(batch, jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec()))
+        batch = Batch(
+            input_ids=np.pad(ids.astype(np.int32), pad, constant_values=cfg.text.bos_token_id),
+            attention_mask=np.pad(mask.astype(np.int32), pad),
+            positions=np.pad(positions, [(0, 0), *pad]),
+            rope_deltas=np.asarray(deltas, np.int32),
+            **vision,
+        )
+        return batch, extra
 
     # --- public API ------------------------------------------------------------------------------------------------
 
@@ -187,7 +187,7 @@ class Model:
 
         Rows at padding positions (attention_mask 0) are returned but mean nothing, as in HF.
         """
-        batch, _, extra = self._prepare(
+        batch, extra = self._prepare(
             input_ids,
             attention_mask,
             pixel_values,
@@ -197,8 +197,8 @@ class Model:
             depth_pixel_values,
             depth_grid_thw,
         )
-        out = self._logits_fn(self.params, self._put(batch))
-        t = batch["input_ids"].shape[1] - extra
+        out = self.sampler.logits(batch)
+        t = batch.input_ids.shape[1] - extra
         return np.asarray(out[:, :t], np.float32)
 
     def generate(
@@ -231,37 +231,13 @@ class Model:
         mask = np.ones_like(ids) if attention_mask is None else np.asarray(attention_mask)
         if mask.ndim == 2 and mask.shape == ids.shape and (mask[:, -1] == 0).any():
             raise ValueError("generate expects left padding: the last column of attention_mask must be 1 in every row")
-        eos = self.generation_config.get("eos_token_id", self.config.text.eos_token_id)
-        eos = eos if eos_token_id is None else eos_token_id
-        eos_ids = tuple(int(e) for e in (eos if isinstance(eos, list | tuple) else [eos]))
-        pad = self.generation_config.get("pad_token_id", eos_ids[0]) if pad_token_id is None else pad_token_id
         sampling = gen.SamplingConfig(do_sample, temperature, top_k, top_p)
-        batch, deltas, extra = self._prepare(
+        batch, _ = self._prepare(
             ids, mask, pixel_values, image_grid_thw, mm_token_type_ids, "left", depth_pixel_values, depth_grid_thw
         )
-        tokens, length = gen.generate_jit(
-            self.params,
-            self._put(batch),
-            jnp.asarray(deltas),
-            jax.random.key(seed),
-            config=self.config,
-            max_new_tokens=int(max_new_tokens),
-            eos_ids=eos_ids,
-            pad_id=int(pad),
-            sampling=sampling,
-        )
-        new = np.asarray(tokens)[:, : int(length)]
+        eos = None if eos_token_id is None else (eos_token_id if isinstance(eos_token_id, list) else [eos_token_id])
+        new = self.sampler.generate(batch, max_new_tokens, sampling, jax.random.key(seed), eos, pad_token_id)
         return np.concatenate([ids.astype(new.dtype), new], axis=1)
-
-    @property
-    def processor(self) -> Processor:
-        """The host preprocessing for this model: the folder's tokenizer and `preprocessor_config.json` when it has
-        them, else the packaged Qwen3-VL ones."""
-        if self._processor is None:
-            self._processor = (
-                Processor(self.config) if self.folder is None else predict_lib.load_processor(self.folder, self.config)
-            )
-        return self._processor
 
     def predict(
         self,
@@ -269,13 +245,11 @@ class Model:
         depth_mm: np.ndarray | None,
         instruction: str,
         intrinsics: Any,
-        processor: Processor | None = None,
         **kwargs: Any,
-    ) -> predict_lib.Prediction:
-        """One RGB-D frame + instruction → `sp_jax.predict.Prediction` (answer text, (u, v, Z) points, XYZ metres);
-        `kwargs` as `sp_jax.predict.predict` (`depth_scale_mm`, `max_new_tokens`, `do_sample`, `seed`)."""
-        processor = self.processor if processor is None else processor
-        return predict_lib.predict(self, rgb, depth_mm, instruction, intrinsics, processor=processor, **kwargs)
+    ) -> points_lib.Prediction:
+        """One RGB-D frame + instruction → `sp_jax.points.Prediction` (answer text, (u, v, Z) points, XYZ metres);
+        `kwargs` as `Sampler.predict` (`depth_scale_mm`, `max_new_tokens`, `do_sample`, `seed`)."""
+        return self.sampler.predict(rgb, depth_mm, instruction, intrinsics, **kwargs)
 
     def save_pretrained(self, path: str | os.PathLike, **kwargs: Any) -> Path:
         """An HF folder (see `checkpoint.save_hf_folder` for `max_shard_bytes`, `dtype`, `write_extra`)."""
@@ -291,18 +265,6 @@ def from_pretrained(
 ) -> Model:
     """Load an HF Qwen3-VL folder (or an sp-jax folder). With `mesh`, parameters land sharded by the logical-axis
     rules of `sp_jax.sharding` (each tensor placed straight into its shards); inputs are replicated and XLA
-    propagates the parameter shardings through the forward."""
-    folder = Path(path)
-    shardings = None
-    if mesh is not None:
-        config = ModelConfig.from_json(folder)
-        abstract = jax.eval_shape(lambda: init_params(config, jax.random.key(0)))
-        shardings = sharding.param_shardings(abstract, mesh)
-    if checkpoint.is_sp_jax_folder(folder):
-        config, params = checkpoint.load_sp_jax_folder(folder, shardings)
-        params = jax.tree.map(lambda x: x.astype(dtype), params)
-    else:
-        config, params = checkpoint.load_hf_folder(folder, shardings, dtype)
-    gen_file = folder / "generation_config.json"
-    generation_config = json.loads(gen_file.read_text()) if gen_file.exists() else None
-    return Model(config, params, generation_config, mesh, folder)
+    propagates the parameter shardings."""
+    config, params, generation_config = load_folder(path, dtype, mesh)
+    return Model(config, params, generation_config, mesh, Path(path))

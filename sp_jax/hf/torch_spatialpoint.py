@@ -30,7 +30,7 @@ from transformers.models.qwen3_vl import modeling_qwen3_vl as hf
 from sp_jax.input_pipeline.positions import rope_index, token_types
 from sp_jax.models.config import ModelConfig
 
-__all__ = ["SpatialPointForConditionalGeneration", "SpatialPointModel"]
+__all__ = ["SpatialPointForConditionalGeneration", "SpatialPointBaseModel"]
 
 _DEPTH_INPUTS = ("depth_pixel_values", "depth_grid_thw")
 
@@ -39,12 +39,12 @@ def _numpy(t: torch.Tensor | None) -> np.ndarray | None:
     return None if t is None else t.detach().cpu().numpy()
 
 
-class SpatialPointModel(hf.Qwen3VLModel):
+class SpatialPointBaseModel(hf.Qwen3VLModel):
     """`Qwen3VLModel` with the depth tower, the depth-token merge and depth-aware M-RoPE (see the module docstring)."""
 
     def __init__(self, config: hf.Qwen3VLConfig):
         super().__init__(config)
-        self.sp_config = ModelConfig.from_hf_dict(config.to_dict(), source="SpatialPointModel config")
+        self.sp_config = ModelConfig.from_hf_dict(config.to_dict(), source="SpatialPointBaseModel config")
         depth = self.sp_config.depth
         if depth.enabled and depth.tower == "dual":
             self.depth_visual = AutoModel.from_config(config.vision_config)
@@ -198,14 +198,14 @@ class SpatialPointModel(hf.Qwen3VLModel):
 
 
 class SpatialPointForConditionalGeneration(hf.Qwen3VLForConditionalGeneration):
-    """`Qwen3VLForConditionalGeneration` on a `SpatialPointModel`; `forward` / `generate` also take
-    `depth_pixel_values` [Np, patch_dim] and `depth_grid_thw` [n, 3] (passed through to `SpatialPointModel.forward`).
+    """`Qwen3VLForConditionalGeneration` on a `SpatialPointBaseModel`; `forward` / `generate` also take
+    `depth_pixel_values` [Np, patch_dim] and `depth_grid_thw` [n, 3] (passed through to its `forward`).
     """
 
     def __init__(self, config: hf.Qwen3VLConfig):
         # Not super().__init__: that would first build a plain Qwen3VLModel only to replace it.
         hf.Qwen3VLPreTrainedModel.__init__(self, config)
-        self.model = SpatialPointModel(config)
+        self.model = SpatialPointBaseModel(config)
         self.lm_head = nn.Linear(config.text_config.hidden_size, config.text_config.vocab_size, bias=False)
         self.post_init()
 

@@ -17,7 +17,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from sp_jax.train.optim import path_str
-from sp_jax.train.step import TrainState
+from sp_jax.train.state import TrainState
 
 
 def _saved_shapes(tree: Any) -> dict[str, tuple[int, ...]]:

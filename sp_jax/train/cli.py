@@ -83,7 +83,13 @@ def main(argv: list[str]) -> int:
         return 2
     from sp_jax.train.trainer import train  # noqa: PLC0415  (jax import only once the arguments are valid)
 
-    result = train(config, args.workdir)
+    hooks = []
+    if config.train.eval_every and config.train.eval_bench:
+        from sp_jax.configs.common import model_config_from  # noqa: PLC0415
+        from sp_jax.eval.run import periodic_eval_hook  # noqa: PLC0415
+
+        hooks.append(periodic_eval_hook(config, model_config_from(config), args.workdir))
+    result = train(config, args.workdir, hooks=hooks)
     if result.preempted:
         print(f"stage {config.train.stage} stopped at step {int(result.state.step)} (SIGTERM); saved, rerun to resume")
         return 143

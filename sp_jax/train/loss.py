@@ -23,6 +23,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from sp_jax.models.adapter import ModelFns
+from sp_jax.models.batch import Batch
+
 LogitsFn = Callable[[Any, jax.Array], jax.Array]  # (head params, hidden [G, C, H]) -> logits [G, C, V]
 
 
@@ -146,3 +149,15 @@ def _backward(logits_fn, chunk, residuals, cotangents):
 
 
 chunked_cross_entropy.defvjp(_forward, _backward, symbolic_zeros=True)
+
+
+def loss_sums(fns: ModelFns, params: Any, batch: Batch, groups: int, chunk: int) -> tuple[jax.Array, dict]:
+    """Summed cross-entropy over the supervised tokens of one micro-batch (the training loss; evaluation's
+    teacher-forced answer loss too), with token and correct counts.
+
+    `groups`: batch shards (the supervised rows are gathered within each); `chunk`: LM-head rows per shard at once.
+    """
+    hidden = fns.hidden(params, batch)
+    rows, targets, weights, counts = supervised_rows(hidden, batch.loss_mask, batch.targets, groups, chunk)
+    ce, correct = chunked_cross_entropy(fns.logits, chunk, fns.head(params), rows, targets, weights, counts)
+    return ce, {"tokens": jnp.sum(weights), "correct": correct}

@@ -35,6 +35,20 @@ def vision_forward_flops(v: VisionConfig, patches: int) -> float:
     return per_patch * patches
 
 
+def text_forward_flops(cfg: ModelConfig, tokens_per_sample: int, head_positions: float) -> dict[str, float]:
+    """Forward FLOPs of the decoder on one sample (spec §7.4): matmuls over `tokens_per_sample`, causal attention
+    (S/2 keys on average) and the LM head at `head_positions` positions."""
+    t = cfg.text
+    nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
+    layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
+    s = tokens_per_sample
+    return {
+        "layers": s * 2 * t.num_hidden_layers * layer,
+        "attention": s * 4 * t.num_hidden_layers * nh * hd * (s / 2),
+        "lm_head": head_positions * 2 * t.vocab_size * h,
+    }
+
+
 def train_flops_per_step(
     cfg: ModelConfig, batch_size: int, seq_len: int, supervised_tokens: float, patches_per_image: int
 ) -> float:
@@ -45,14 +59,12 @@ def train_flops_per_step(
     RGB image plus (when depth is enabled) one depth image per sample through a tower. Frozen stage-1 weights are
     counted like trainable ones (the usual MFU convention), so stage-1 MFU is an upper bound on work done.
     """
-    t = cfg.text
-    nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
-    layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
-    lm = seq_len * (2 * t.num_hidden_layers * layer + 4 * t.num_hidden_layers * nh * hd * seq_len / 2)
-    head = 2 * t.vocab_size * h
+    per_sample = text_forward_flops(cfg, seq_len, head_positions=0)
+    lm = per_sample["layers"] + per_sample["attention"]
+    head = text_forward_flops(cfg, 0, supervised_tokens)["lm_head"]
     images = 2 if cfg.depth.enabled else 1
     vision = images * vision_forward_flops(cfg.vision, patches_per_image)
-    return 3.0 * (batch_size * (lm + vision) + supervised_tokens * head)
+    return 3.0 * (batch_size * (lm + vision) + head)
 
 
 def measure_matmul_flops(n: int = 1024, repeats: int = 20) -> float:

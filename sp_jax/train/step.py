@@ -11,77 +11,19 @@ Logits are computed only at supervised positions, in chunks, for only as many ch
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Callable
 from typing import Any
 
-import flax
 import jax
 import jax.numpy as jnp
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 
+from sp_jax import sharding
+from sp_jax.models.adapter import ModelFns
+from sp_jax.models.batch import Batch
 from sp_jax.train import loss
-from sp_jax.train.optim import Optimizer
-
-Batch = dict[str, Any]
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelFns:
-    """The two pure functions the step needs from a model, on the canonical parameter tree."""
-
-    hidden: Callable[[Any, Batch], jax.Array]  # (params, micro-batch) -> final-normed hidden states [B, T, H]
-    head: Callable[[Any], Any]  # params -> the subtree the LM head reads (so only it enters the chunked loss)
-    logits: Callable[[Any, jax.Array], jax.Array]  # (head subtree, hidden [..., H]) -> logits [..., V]
-
-
-@flax.struct.dataclass
-class TrainState:
-    step: jax.Array  # int32 scalar: optimiser steps taken
-    params: Any
-    opt_state: Any
-
-
-def init_state(params: Any, opt: Optimizer) -> TrainState:
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt.tx.init(params))
-
-
-def state_shardings(abstract_state: TrainState, param_shardings: Any, opt: Optimizer, mesh: Mesh) -> TrainState:
-    """Shardings for every leaf of the state: optimiser moments follow their parameter, counters are replicated."""
-    replicated = NamedSharding(mesh, PartitionSpec())
-    masked = lambda x: isinstance(x, optax.MaskedNode)
-    opt_sh = optax.tree_map_params(
-        opt.tx,
-        lambda _, sharding: sharding,
-        abstract_state.opt_state,
-        param_shardings,
-        transform_non_params=lambda _: replicated,
-        is_leaf=masked,
-    )
-    # Keep partition's placeholders where a group holds no state, so the tree matches the state exactly.
-    opt_sh = jax.tree.map(lambda a, s: a if masked(a) else s, abstract_state.opt_state, opt_sh, is_leaf=masked)
-    return TrainState(step=replicated, params=param_shardings, opt_state=opt_sh)
-
-
-def loss_sums(fns: ModelFns, params: Any, batch: Batch, groups: int, chunk: int) -> tuple[jax.Array, dict]:
-    """Summed cross-entropy over supervised tokens of one micro-batch, with token and correct counts.
-
-    `groups`: batch shards (the supervised rows are gathered within each); `chunk`: LM-head rows per shard at once.
-    """
-    hidden = fns.hidden(params, batch)
-    rows, targets, weights, counts = loss.supervised_rows(hidden, batch["loss_mask"], batch["targets"], groups, chunk)
-    ce, correct = loss.chunked_cross_entropy(fns.logits, chunk, fns.head(params), rows, targets, weights, counts)
-    return ce, {"tokens": jnp.sum(weights), "correct": correct}
-
-
-def batch_shards(batch_shardings: Batch) -> int:
-    """How many ways the micro-batch axis is split: the mesh axes on `input_ids`' batch axis (behind `[A]`)."""
-    s = batch_shardings["input_ids"]
-    axes = s.spec[1] if len(s.spec) > 1 else None
-    axes = () if axes is None else (axes,) if isinstance(axes, str) else tuple(axes)
-    return math.prod(s.mesh.shape[a] for a in axes)
+from sp_jax.train.state import StateLayout, TrainState
 
 
 def accumulated_grads(fns: ModelFns, trainable: Any, groups: int = 1, chunk: int = 64) -> Callable:
@@ -106,7 +48,7 @@ def accumulated_grads(fns: ModelFns, trainable: Any, groups: int = 1, chunk: int
 
         def micro(acc, mb):
             (ce, aux), g = jax.value_and_grad(
-                lambda tp: loss_sums(fns, merge(tp, frozen_p), mb, groups, chunk), has_aux=True
+                lambda tp: loss.loss_sums(fns, merge(tp, frozen_p), mb, groups, chunk), has_aux=True
             )(train_p)
             g_acc, ce_acc, aux_acc = acc
             return (jax.tree.map(jnp.add, g_acc, g), ce_acc + ce, jax.tree.map(jnp.add, aux_acc, aux)), None
@@ -129,16 +71,17 @@ def accumulated_grads(fns: ModelFns, trainable: Any, groups: int = 1, chunk: int
 
 def make_train_step(
     fns: ModelFns,
-    opt: Optimizer,
-    shardings: TrainState,
+    layout: StateLayout,
     batch_shardings: Batch,
     logits_chunk: int = 64,
 ) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
-    """`train_step(state, batch) -> (state, metrics)`, jitted with explicit shardings, donating `state`.
+    """`train_step(state, batch) -> (state, metrics)`, jitted with the layout's shardings, donating `state`.
 
+    `batch_shardings`: of the `[A, ...]` stack (`sharding.batch_shardings(stack, mesh, stacked=True)`).
     `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time).
     """
-    grads_fn = accumulated_grads(fns, opt.trainable, batch_shards(batch_shardings), logits_chunk)
+    opt, shardings = layout.opt, layout.shardings
+    grads_fn = accumulated_grads(fns, opt.trainable, sharding.batch_shard_count(layout.mesh), logits_chunk)
 
     def step(state: TrainState, batch: Batch):
         grads, metrics = grads_fn(state.params, batch)
@@ -148,7 +91,7 @@ def make_train_step(
         metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
-    replicated = NamedSharding(jax.tree.leaves(shardings)[0].mesh, PartitionSpec())
+    replicated = NamedSharding(layout.mesh, PartitionSpec())
     return jax.jit(
         step,
         in_shardings=(shardings, batch_shardings),

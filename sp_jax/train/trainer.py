@@ -26,23 +26,23 @@ from typing import Any
 import jax
 import ml_collections
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
+from tqdm import tqdm
 
 from sp_jax import sharding
 from sp_jax.configs.common import model_config_from
-from sp_jax.train import checkpoint, metrics, optim
-from sp_jax.train.step import Batch, ModelFns, TrainState, init_state, make_train_step, state_shardings
+from sp_jax.hf import checkpoint as hf_checkpoint
+from sp_jax.input_pipeline import pipeline
+from sp_jax.models import model as model_lib
+from sp_jax.models.adapter import ModelFns, build_model
+from sp_jax.models.batch import Batch, stack
+from sp_jax.models.config import ModelConfig
+from sp_jax.train import checkpoint, metrics
+from sp_jax.train.state import StateLayout, TrainState, fresh_state, random_params, state_layout
+from sp_jax.train.step import make_train_step
 
+# Called every `train.eval_every` steps with the state just updated; returns metrics to log (or None). The periodic
+# bench evaluation is one (`sp_jax.eval.run.periodic_eval_hook`): the caller passes it, the trainer knows no evaluation.
 Hook = Callable[[int, TrainState], dict[str, float] | None]
-
-
-@dataclasses.dataclass(frozen=True)
-class Model:
-    """What the trainer needs from a model: a boxed init (logical axis names on every parameter) and the step fns."""
-
-    init: Callable[[jax.Array], Any]  # rng -> boxed parameter tree (flax `Partitioned` leaves)
-    fns: ModelFns
-    check_batch: Callable[[Batch], None] = lambda batch: None  # host-side consistency check of one micro-batch
 
 
 @dataclasses.dataclass
@@ -74,52 +74,10 @@ def maybe_initialize_distributed() -> None:
         jax.distributed.initialize()  # cluster auto-detection
 
 
-def build_model(model_cfg: Any) -> Model:
-    from sp_jax.models import model as model_lib  # noqa: PLC0415  (heavy; only when training)
-
-    module = model_lib.SpatialPointModel(model_cfg)
-    fns = ModelFns(
-        hidden=lambda p, b: module.apply({"params": p}, b),
-        head=lambda p: model_lib.lm_head_params(model_cfg, p),
-        logits=lambda head, h: module.apply({"params": head}, h, method="logits"),
-    )
-    return Model(
-        init=lambda rng: model_lib.init_params(model_cfg, rng),
-        fns=fns,
-        check_batch=lambda b: model_lib.check_batch(b, model_cfg),
-    )
-
-
-def build_data(config: ml_collections.ConfigDict, model_cfg: Any, micro_batch: int) -> Data:
-    from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
-
+def pipeline_data(config: ml_collections.ConfigDict, model_cfg: ModelConfig, micro_batch: int) -> Data:
+    """The grain pipeline of `config.data` for this process (`micro_batch` sequences per host batch)."""
     it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch)
     return Data(iterator=it, num_records=n)
-
-
-def bench_hook(config: ml_collections.ConfigDict, model_cfg: Any, workdir: Path) -> Hook:
-    """Generation on `train.eval_bench` with the current parameters (paper sampling), scored by `sp_jax.eval`;
-    predictions and reports go to `workdir/eval/step_N/`, the numeric metrics to metrics.jsonl as `eval/...`."""
-    from sp_jax import tokenizer  # noqa: PLC0415  (the eval stack is only needed when evaluating)
-    from sp_jax.eval import run as eval_run  # noqa: PLC0415
-    from sp_jax.generate import PAPER_SAMPLING  # noqa: PLC0415
-    from sp_jax.hf.api import Model as HFModel  # noqa: PLC0415
-
-    tok = tokenizer.load_tokenizer()
-
-    def flatten(prefix: str, tree: Any) -> dict[str, float]:
-        if isinstance(tree, dict):
-            return {k: v for key, sub in tree.items() for k, v in flatten(f"{prefix}/{key}", sub).items()}
-        return {prefix: float(tree)} if isinstance(tree, int | float) and not isinstance(tree, bool) else {}
-
-    def hook(step: int, state: TrainState) -> dict[str, float]:
-        generate = eval_run.generate_fn_for(
-            HFModel(model_cfg, state.params), tok, PAPER_SAMPLING, config.data.max_answer_tokens, config.train.seed
-        )
-        scores = eval_run.run(config.train.eval_bench, generate, workdir / "eval" / f"step_{step}")
-        return flatten("eval", scores.metrics)
-
-    return hook
 
 
 def stage_steps(config: ml_collections.ConfigDict, num_records: int) -> int:
@@ -129,26 +87,30 @@ def stage_steps(config: ml_collections.ConfigDict, num_records: int) -> int:
     return max(1, math.ceil(s.epochs * num_records / config.train.batch_size))
 
 
-def _stacked_shardings(micro: Batch, mesh: jax.sharding.Mesh) -> Batch:
-    """Shardings of the `[A, ...]` accumulation stack: the micro-batch's sharding behind a replicated leading axis."""
-    return jax.tree.map(
-        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
-    )
-
-
-def check_batch(micro: Batch, config: ml_collections.ConfigDict, step: int) -> None:
+def check_lengths(micro: Batch, config: ml_collections.ConfigDict) -> None:
     """Host-side checks the jitted step cannot make: static length and supervised positions per row."""
     seq_len, k = config.data.seq_len, config.data.max_answer_tokens
-    if micro["input_ids"].shape[1] != seq_len:
-        raise ValueError(
-            f"step {step}: batch sequence length {micro['input_ids'].shape[1]} != config.data.seq_len {seq_len}"
-        )
-    counts = (np.asarray(micro["loss_mask"]) > 0).sum(axis=1)
+    if micro.input_ids.shape[1] != seq_len:
+        raise ValueError(f"batch sequence length {micro.input_ids.shape[1]} != config.data.seq_len {seq_len}")
+    counts = (np.asarray(micro.loss_mask) > 0).sum(axis=1)
     if counts.max(initial=0) > k:
         row = int(counts.argmax())
-        raise ValueError(
-            f"step {step}: row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k}"
-        )
+        raise ValueError(f"row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k}")
+
+
+def check_config(config: ml_collections.ConfigDict) -> int:
+    """Refuse a stage the config cannot run; returns the per-process micro-batch size."""
+    stage, tc = config.train.stage, config.train
+    if stage not in (1, 2):
+        raise ValueError(f"config.train.stage = {stage!r}; expected 1 or 2")
+    if stage == 1 and model_config_from(config).depth.input == "none":
+        raise ValueError("stage 1 trains only the depth tower, and this config is RGB-only (model.depth.input='none')")
+    if tc.batch_size % tc.grad_accum:
+        raise ValueError(f"config.train.batch_size {tc.batch_size} not divisible by grad_accum {tc.grad_accum}")
+    micro = tc.batch_size // tc.grad_accum
+    if micro % jax.process_count():
+        raise ValueError(f"micro-batch {micro} not divisible by {jax.process_count()} processes")
+    return micro // jax.process_count()
 
 
 class _Preemption:
@@ -168,187 +130,169 @@ class _Preemption:
             signal.signal(signal.SIGTERM, self._previous)
 
 
-def train(
-    config: ml_collections.ConfigDict,
-    workdir: str | Path,
-    *,
-    model: Model | None = None,
-    data: Data | None = None,
-    hooks: Sequence[Hook] = (),
-) -> TrainResult:
-    """Run stage `config.train.stage` in `workdir`. `model` / `data` default to the project's model and pipeline."""
-    maybe_initialize_distributed()
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    stage, tc = config.train.stage, config.train
-    if stage not in (1, 2):
-        raise ValueError(f"config.train.stage = {stage!r}; expected 1 or 2")
-    if stage == 1 and model_config_from(config).depth.input == "none":
-        raise ValueError("stage 1 trains only the depth tower, and this config is RGB-only (model.depth.input='none')")
-    if tc.batch_size % tc.grad_accum:
-        raise ValueError(f"config.train.batch_size {tc.batch_size} not divisible by grad_accum {tc.grad_accum}")
-    micro = tc.batch_size // tc.grad_accum
-    if micro % jax.process_count():
-        raise ValueError(f"micro-batch {micro} not divisible by {jax.process_count()} processes")
-    ckpt = checkpoint.Checkpointer(workdir / "checkpoints", keep=tc.keep, async_save=tc.async_checkpoint)
-    saved_step = ckpt.latest_step()
-    if saved_step is not None:
-        saved_stage = ckpt.saved_config(saved_step)["train"]["stage"]
-        if saved_stage != stage:
-            raise ValueError(
-                f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
-                f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
-            )
-    model_cfg = model_config_from(config)
-    model = model or build_model(model_cfg)
-    data = data or build_data(config, model_cfg, micro // jax.process_count())
-    if tc.eval_every and tc.eval_bench:
-        hooks = (*hooks, bench_hook(config, model_cfg, workdir))
-    total = stage_steps(config, data.num_records)
-    mesh = sharding.make_mesh(**config.mesh)
-    lead = jax.process_index() == 0
+class _StepLog:
+    """Metrics of the step dispatched last, fetched only after the next one is queued (the device never waits on the
+    host); a non-finite loss stops the run before anything of that step is saved."""
 
-    # Abstract init → shardings; nothing is materialised unsharded.
-    boxed = jax.eval_shape(model.init, jax.random.key(tc.seed))
-    param_sh = sharding.param_shardings(boxed, mesh)
-    abstract_params = sharding.unbox(boxed)
-    opt = optim.make_optimizer(abstract_params, config.optim, config[f"stage{stage}"].groups, total)
-    if lead:
-        print(f"stage {stage}: {total} steps, parameter groups:\n{opt.table(abstract_params)}")
-    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), abstract_params)
-    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
-    target = jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract_state, state_sh)
+    def __init__(self, config: ml_collections.ConfigDict, model_cfg: ModelConfig, total: int, writer, bar, ckpt):
+        tc = config.train
+        self.log_every, self.total, self.writer, self.bar, self.ckpt = tc.log_every, total, writer, bar, ckpt
+        self.peak = metrics.device_peak_flops(tc.peak_flops) * jax.device_count()
+        self.flops = functools.partial(
+            metrics.train_flops_per_step,
+            model_cfg,
+            tc.batch_size,
+            config.data.seq_len,
+            patches_per_image=(config.data.image_size // model_cfg.vision.patch_size) ** 2,
+        )
+        self.history: list[dict[str, float]] = []
+        self.pending: tuple[int, dict, dict] | None = None  # (step, device metrics, host stats)
+        self.last_done = time.perf_counter()
 
-    data_source_iter = data.iterator
-    if saved_step is not None:
-        state = ckpt.restore(target, data_source_iter, saved_step)
-    else:
-        params = initial_params(config, model, param_sh, target.params)
-        state = jax.jit(lambda p: init_state(p, opt), out_shardings=state_sh, donate_argnums=0)(params)
+    def dispatched(self, step: int, device_metrics: dict, host: dict) -> None:
+        self.flush()
+        self.pending = (step, device_metrics, host)
 
-    stacked_sh = None
-    step_fn = None
-    flops = None
-    peak = metrics.device_peak_flops(tc.peak_flops) * jax.device_count()
-    writer = metrics.MetricsWriter(workdir, enabled=lead)
-    history: list[dict[str, float]] = []
-    start = int(state.step)
-    pending: tuple[int, dict, dict] | None = None  # (step, device metrics, host stats) of the last dispatched step
-    last_done = time.perf_counter()
-    config_json = config.to_dict()
+    def write(self, step: int, m: dict[str, float]) -> None:
+        self.writer.write(step, m)
+        self.history.append({"step": step, **m})
 
-    def flush(p) -> None:
-        nonlocal last_done
-        step, device_metrics, host = p
+    def flush(self) -> None:
+        if self.pending is None:
+            return
+        (step, device_metrics, host), self.pending = self.pending, None
         m = metrics.to_host(device_metrics)  # blocks until that step finished
         now = time.perf_counter()
         if not math.isfinite(m["loss"]):
             raise FloatingPointError(
                 f"step {step}: non-finite loss {m['loss']}; stopping without saving (last checkpoint: "
-                f"{ckpt.latest_step()})"
+                f"{self.ckpt.latest_step()})"
             )
-        dt = now - last_done
-        last_done = now
+        dt, self.last_done = now - self.last_done, now
         m.update(
             step_time=dt,
             tokens_per_s=host["tokens"] / dt,
-            mfu=flops(m["tokens"]) / dt / peak,
+            mfu=self.flops(m["tokens"]) / dt / self.peak,
             batch_crc32=host["crc32"],
         )
         m["lr"] = next(v for k, v in m.items() if k.startswith("lr/"))
-        if step % tc.log_every == 0 or step == total:
-            writer.write(step, m)
-            history.append({"step": step, **m})
-            bar.set_postfix(loss=f"{m['loss']:.4f}", acc=f"{m['token_accuracy']:.3f}")
+        if step % self.log_every == 0 or step == self.total:
+            self.write(step, m)
+            self.bar.set_postfix(loss=f"{m['loss']:.4f}", acc=f"{m['token_accuracy']:.3f}")
 
-    from tqdm import tqdm  # noqa: PLC0415
 
-    bar = tqdm(total=total, initial=start, disable=not lead, desc=f"stage {stage}", dynamic_ncols=True)
+def _checked_micro_batches(data: Data, model: ModelFns, config: ml_collections.ConfigDict, step: int) -> list[Batch]:
+    micros = [next(data.iterator) for _ in range(config.train.grad_accum)]
+    for mb in micros:
+        try:
+            check_lengths(mb, config)
+            model.check_batch(mb)
+        except ValueError as e:
+            raise ValueError(f"step {step}: {e}") from e
+    return micros
+
+
+def train(
+    config: ml_collections.ConfigDict,
+    workdir: str | Path,
+    *,
+    model: ModelFns | None = None,
+    data: Data | None = None,
+    hooks: Sequence[Hook] = (),
+) -> TrainResult:
+    """Run stage `config.train.stage` in `workdir`. `model` / `data` default to the project's model and pipeline;
+    `hooks` run every `train.eval_every` steps."""
+    # --- setup: checks, data, state layout, the state (resumed or fresh)
+    maybe_initialize_distributed()
+    micro = check_config(config)
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    tc, stage = config.train, config.train.stage
+    ckpt = checkpoint.Checkpointer(workdir / "checkpoints", keep=tc.keep, async_save=tc.async_checkpoint)
+    saved_step = ckpt.latest_step()
+    if saved_step is not None and (saved_stage := ckpt.saved_config(saved_step)["train"]["stage"]) != stage:
+        raise ValueError(
+            f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
+            f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
+        )
+    model_cfg = model_config_from(config)
+    model = model or build_model(model_cfg)
+    data = data or pipeline_data(config, model_cfg, micro)
+    total = stage_steps(config, data.num_records)
+    mesh = sharding.make_mesh(**config.mesh)
+    layout = state_layout(model.init, mesh, config.optim, config[f"stage{stage}"].groups, total, tc.seed)
+    lead = jax.process_index() == 0
+    if lead:
+        print(f"stage {stage}: {total} steps, parameter groups:\n{layout.opt.table(layout.abstract_params)}")
+    if saved_step is not None:
+        state = ckpt.restore(layout.target, data.iterator, saved_step)
+    else:
+        state = fresh_state(layout, initial_params(config, model, layout))
+    writer = metrics.MetricsWriter(workdir, enabled=lead)
+    bar = tqdm(total=total, initial=int(state.step), disable=not lead, desc=f"stage {stage}", dynamic_ncols=True)
+    log = _StepLog(config, model_cfg, total, writer, bar, ckpt)
+    config_json = config.to_dict()
+    step_fn = batch_sh = None
     preempted = False
     try:
+        # --- loop: one optimiser step per iteration; hooks, checkpoints and SIGTERM after it
         with _Preemption() as preemption:
-            for step in range(start + 1, total + 1):
-                micros = [next(data_source_iter) for _ in range(tc.grad_accum)]
-                for mb in micros:
-                    check_batch(mb, config, step)
-                    try:
-                        model.check_batch(mb)
-                    except ValueError as e:
-                        raise ValueError(f"step {step}: {e}") from e
-                batch = jax.tree.map(lambda *xs: np.stack(xs), *micros)
+            for step in range(int(state.step) + 1, total + 1):
+                batch = stack(_checked_micro_batches(data, model, config, step))
                 if step_fn is None:
-                    stacked_sh = _stacked_shardings(micros[0], mesh)
-                    step_fn = make_train_step(model.fns, opt, state_sh, stacked_sh, tc.logits_chunk)
-                    flops = functools.partial(
-                        metrics.train_flops_per_step,
-                        model_cfg,
-                        tc.batch_size,
-                        config.data.seq_len,
-                        patches_per_image=(config.data.image_size // model_cfg.vision.patch_size) ** 2,
-                    )
-                global_batch = jax.tree.map(
-                    lambda x, s: jax.make_array_from_process_local_data(s, x), batch, stacked_sh
-                )
+                    batch_sh = sharding.batch_shardings(batch, mesh, stacked=True)
+                    step_fn = make_train_step(model, layout, batch_sh, tc.logits_chunk)
+                global_batch = jax.tree.map(jax.make_array_from_process_local_data, batch_sh, batch)
                 host = {
-                    "tokens": float(batch["attention_mask"].sum()) * jax.process_count(),
-                    "crc32": zlib.crc32(np.ascontiguousarray(batch["input_ids"]).tobytes()),
+                    "tokens": float(batch.attention_mask.sum()) * jax.process_count(),
+                    "crc32": zlib.crc32(np.ascontiguousarray(batch.input_ids).tobytes()),
                 }
                 state, device_metrics = step_fn(state, global_batch)
-                if pending is not None:
-                    flush(pending)
-                pending = (step, device_metrics, host)
+                log.dispatched(step, device_metrics, host)
                 bar.update(1)
                 if hooks and tc.eval_every and step % tc.eval_every == 0:
-                    flush(pending)
-                    pending = None
+                    log.flush()
                     for hook in hooks:
                         if result := hook(step, state):
-                            writer.write(step, result)
-                            history.append({"step": step, **result})
+                            log.write(step, result)
                 if step % tc.ckpt_every == 0 or step == total or preemption.requested:
-                    if pending is not None:
-                        flush(pending)  # the loss of the step being saved must be finite
-                        pending = None
-                    ckpt.save(step, state, data_source_iter, config_json)
+                    log.flush()  # the loss of the step being saved must be finite
+                    ckpt.save(step, state, data.iterator, config_json)
                 if preemption.requested:
                     preempted = True
                     break
-            if pending is not None:
-                flush(pending)
+            log.flush()
     finally:
+        # --- teardown
         ckpt.wait()
         ckpt.close()
         writer.close()
         bar.close()
-    return TrainResult(state=state, history=history, preempted=preempted)
+    return TrainResult(state=state, history=log.history, preempted=preempted)
 
 
-def initial_params(config: ml_collections.ConfigDict, model: Model, param_sh: Any, target_params: Any) -> Any:
+def initial_params(config: ml_collections.ConfigDict, model: ModelFns, layout: StateLayout) -> Any:
     """Fresh parameters, placed straight into their shardings: stage-1 weights for stage 2, a pretrained folder
     (`model.init`), else random init."""
     tc = config.train
+    target_params = layout.target.params
     if tc.stage == 2 and tc.init_from:
         return checkpoint.restore_params(Path(tc.init_from) / "checkpoints", target_params)
     if tc.stage == 2 and model_config_from(config).depth.enabled:
         # An RGB-only model has no stage 1; a SpatialPoint model's stage 2 must not silently start untrained.
         raise ValueError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
     if config.model.init:
-        return pretrained_params(config.model.init, model_config_from(config), param_sh, target_params)
-    init = jax.jit(lambda rng: sharding.unbox(model.init(rng)), out_shardings=param_sh)
-    return init(jax.random.key(tc.seed))
+        return pretrained_params(config.model.init, model_config_from(config), layout.param_shardings, target_params)
+    return random_params(layout, model.init, tc.seed)
 
 
-def pretrained_params(path: str | Path, model_cfg: Any, param_sh: Any, target_params: Any) -> Any:
+def pretrained_params(path: str | Path, model_cfg: ModelConfig, param_sh: Any, target_params: Any) -> Any:
     """Parameters of an HF or sp-jax folder for the model `model_cfg`, each leaf loaded into its target sharding.
 
     A plain Qwen3-VL source for a SpatialPoint model is converted the way the paper initialises SpatialPoint
     (`models.model.spatialpoint_from_qwen3vl`: the depth tower a copy of the RGB tower, the `<dpt_*>` embedding rows
     the mean of the trained rows). Shapes that do not match the config are an error naming the parameters.
     """
-    from sp_jax.hf import checkpoint as hf_checkpoint  # noqa: PLC0415  (HF interop only when importing weights)
-    from sp_jax.models import model as model_lib  # noqa: PLC0415
-    from sp_jax.models.config import ModelConfig  # noqa: PLC0415
-
     source_cfg = ModelConfig.from_json(path)
     # A plain source for a SpatialPoint model: load it as the plain model it is, then convert.
     convert = model_cfg.depth.enabled and not source_cfg.depth.enabled
