@@ -207,7 +207,7 @@ PROBES = [
     ("train_not_a_dataset", TRAIN + " --config.data.path={det}", r"config.data.path = .*: holds no dataset_info"),
     ("train_empty_data_path", "train --config configs/mini.py --workdir {root}/wd", r"config.data.path is empty"),
     ("train_workdir_is_a_file", TRAIN.replace("{root}/wd", "{a_file}"), r"--workdir .*a_file: exists and is not a fo"),
-    ("train_stage2_no_init_from", TRAIN + " --config.train.stage=2", r"config.train.init_from: stage 2 of a depth"),
+    ("train_stage2_no_init_from", TRAIN + " --config.train.stage=2", r"stage 2 needs config.train.init_from = a st"),
     ("train_missing_config", "train --config configs/nope.py --workdir {root}/wd", r"--config configs/nope.py: no su"),
     ("build_mask_threshold_abc", BUILD, r"field 'mask_threshold': expected a number, got 'abc'"),
     ("build_box2", BUILD.replace("{name}.json", "box2.json"), r"field 'box': expected \[x0, y0, x1, y1\]"),
@@ -327,12 +327,12 @@ def test_readme_train_command_reads_the_synth_folder_and_mini_fits_it(ws, tmp_pa
     model step itself is replaced: compiling it costs minutes on this CPU)."""
     seen = {}
 
-    def pipeline_only(config, workdir):
+    def pipeline_only(config, workdir, hooks=()):
         model_cfg = model_config_from(config)
-        data = trainer.build_data(config, model_cfg, config.train.batch_size)
+        data = trainer.pipeline_data(config, model_cfg, config.train.batch_size)
         steps = -(-data.num_records // config.train.batch_size) + 1  # one epoch and a bit: every record once
-        for step in range(1, steps + 1):
-            trainer.check_batch(next(data.iterator), config, step)
+        for _ in range(steps):
+            trainer.check_lengths(next(data.iterator), config)
         seen.update(path=config.data.path, records=data.num_records, workdir=workdir)
         raise SystemExit(0)
 

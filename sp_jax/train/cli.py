@@ -5,8 +5,8 @@ ml_collections `config_flags` (absl flags): every `--config.a.b=value` must name
 key's type (an int key refuses `True` and `2.5`; strings may be given bare; tuples as `--config.x='(1, 2)'`).
 `--config.data.path` may be the folder `sp-jax data synth|build --out D` wrote, or the TFDS folder inside it.
 
-Before anything is compiled the config is checked: batch sizes, the data set, the workdir, stage 2's starting point;
-each problem is a `UserError` naming the key.
+Before anything is built the config is checked (`trainer.check_config`: stage, batch sizes against grad_accum and
+the mesh), then the data set and the workdir; each problem is a `UserError` naming the key or flag.
 """
 
 from __future__ import annotations
@@ -16,15 +16,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import jax
 import ml_collections
 from absl import flags
 from ml_collections import config_flags
 
-from sp_jax import sharding
+from sp_jax.configs.common import model_config_from
 from sp_jax.errors import UserError
+from sp_jax.eval.run import periodic_eval_hook
 from sp_jax.input_pipeline import tfds_builder
-from sp_jax.train.trainer import maybe_initialize_distributed, train
+from sp_jax.train.trainer import check_config, maybe_initialize_distributed, train
 
 
 def _unknown_key(config: ml_collections.ConfigDict, override: str) -> str | None:
@@ -75,45 +75,6 @@ def _base_config(values: flags.FlagValues, spec: str) -> ml_collections.ConfigDi
     return fresh.config
 
 
-def _positive_int(config: ml_collections.ConfigDict, key: str) -> int:
-    section, _, leaf = key.rpartition(".")
-    value = config[section][leaf]
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise UserError(f"config.{key} = {value!r}: expected a positive integer")
-    return value
-
-
-def check_config(config: ml_collections.ConfigDict) -> None:
-    """The checks `train` would otherwise fail late on (or not at all), each naming its key."""
-    tc = config.train
-    if tc.stage not in (1, 2):
-        raise UserError(f"config.train.stage = {tc.stage!r}: expected 1 or 2")
-    batch, accum = _positive_int(config, "train.batch_size"), _positive_int(config, "train.grad_accum")
-    for key in ("data.seq_len", "data.max_answer_tokens", "train.log_every", "train.ckpt_every"):
-        _positive_int(config, key)
-    if batch % accum:
-        raise UserError(f"config.train.batch_size = {batch} is not divisible by config.train.grad_accum = {accum}")
-    try:
-        mesh = sharding.make_mesh(**config.mesh)
-    except ValueError as e:
-        raise UserError(f"config.mesh: {e}") from e
-    micro, batch_devices = batch // accum, mesh.shape["data"] * mesh.shape["fsdp"]
-    if micro % jax.process_count() or micro % batch_devices:
-        raise UserError(
-            f"config.train.batch_size / grad_accum = {micro} (the micro-batch) must be divisible by the "
-            f"{batch_devices} devices of the mesh's data x fsdp axes and by {jax.process_count()} process(es)"
-        )
-    if tc.stage == 2 and config.model.depth.input != "none" and not tc.init_from:
-        raise UserError(
-            "config.train.init_from: stage 2 of a depth model starts from a stage-1 workdir "
-            "(--config.train.init_from=W/stage1); stage 1 trains the depth tower first"
-        )
-    if tc.stage == 1 and config.model.depth.input == "none":
-        raise UserError("config.train.stage = 1 trains only the depth tower, and this config is RGB-only")
-    if tc.init_from and not (Path(tc.init_from) / "checkpoints").is_dir():
-        raise UserError(f"config.train.init_from = {tc.init_from!r}: not a training workdir (no checkpoints/ in it)")
-
-
 def check_workdir(workdir: Path) -> None:
     """The workdir must be (or become) a writable folder."""
     if workdir.exists() and not workdir.is_dir():
@@ -137,7 +98,10 @@ def main(argv: list[str]) -> int:
     check_config(config)
     config.data.path = str(tfds_builder.dataset_folder(config.data.path, "config.data.path"))
     check_workdir(args.workdir)
-    result = train(config, args.workdir)
+    hooks = []
+    if config.train.eval_every and config.train.eval_bench:
+        hooks.append(periodic_eval_hook(config, model_config_from(config), args.workdir))
+    result = train(config, args.workdir, hooks=hooks)
     if result.preempted:
         print(f"stage {config.train.stage} stopped at step {int(result.state.step)} (SIGTERM); saved, rerun to resume")
         return 143
