@@ -7,6 +7,8 @@ then normalised and patchified exactly like an RGB image.
 
 from __future__ import annotations
 
+import math
+import warnings
 from collections.abc import Sequence
 from typing import Literal
 
@@ -38,6 +40,35 @@ def check_depth_mm(depth_mm: np.ndarray, name: str = "depth_mm") -> np.ndarray:
         f"{name}: dtype {depth_mm.dtype}; depth must be uint16 millimetres (convert explicitly, e.g. "
         f"np.round(metres * 1000).astype(np.uint16), so no value is silently truncated)"
     )
+
+
+# Below this fraction of valid (non-zero) pixels a depth map is almost certainly a wrong file or scale.
+MIN_VALID_FRACTION = 0.01
+
+
+class DepthWarning(UserWarning):
+    """A depth map that is readable but almost certainly not what was meant (e.g. nearly every pixel invalid)."""
+
+
+def check_depth_image(values: np.ndarray, where: str, scale_flag: str = "--depth-scale") -> None:
+    """Raise ValueError for a depth image that cannot hold millimetres: 8-bit (255 mm at most)."""
+    if values.dtype in (np.uint8, np.int8, bool):
+        raise ValueError(
+            f"{where}: an 8-bit depth image (max {int(values.max(initial=0))}); expected a 16-bit PNG in millimetres, "
+            f"or a 16-bit PNG of sensor units with {scale_flag} (mm per unit)"
+        )
+
+
+def warn_if_mostly_invalid(depth_mm: np.ndarray, where: str) -> None:
+    """Warn (DepthWarning) when fewer than MIN_VALID_FRACTION of the pixels have a depth."""
+    valid = float(np.count_nonzero(depth_mm)) / max(depth_mm.size, 1)
+    if valid < MIN_VALID_FRACTION:
+        warnings.warn(
+            f"{where}: only {100 * valid:.2f}% of the depth pixels are valid (non-zero); is this the right file and "
+            "scale?",
+            DepthWarning,
+            stacklevel=2,
+        )
 
 
 def encode_spatialbot(depth_mm: np.ndarray) -> np.ndarray:
@@ -80,6 +111,19 @@ def encode_depth3ch(
     d = check_depth_mm(depth_mm).astype(np.float64)
     q = _quantise(d, float(min_mm), float(max_mm), "depth_range_mm")
     return np.repeat(q[..., None], 3, axis=-1)
+
+
+def units_to_mm(depth: np.ndarray, depth_scale_mm: float, name: str = "depth_mm") -> np.ndarray:
+    """Depth in sensor units → uint16 mm. Scale 1 demands uint16 mm already; otherwise integer units × scale."""
+    if not (isinstance(depth_scale_mm, int | float) and math.isfinite(depth_scale_mm) and depth_scale_mm > 0):
+        raise ValueError(f"depth_scale_mm: must be a positive number of millimetres per unit, got {depth_scale_mm!r}")
+    is_units = isinstance(depth, np.ndarray) and depth.ndim == 2 and np.issubdtype(depth.dtype, np.integer)
+    if depth_scale_mm == 1 or not is_units or depth.min(initial=0) < 0:
+        return check_depth_mm(depth, name)  # uint16 mm already, or an error naming what is wrong
+    mm = np.rint(depth.astype(np.float64) * depth_scale_mm)
+    if mm.max(initial=0) > np.iinfo(np.uint16).max:
+        raise ValueError(f"{name}: {mm.max():.0f} mm after depth_scale_mm={depth_scale_mm} does not fit uint16 mm")
+    return mm.astype(np.uint16)
 
 
 def check_intrinsics(intrinsics: Sequence[float] | np.ndarray | None, name: str = "intrinsics") -> np.ndarray:

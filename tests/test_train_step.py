@@ -9,11 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.sharding import NamedSharding, PartitionSpec
 
 from sp_jax import sharding
 from sp_jax.configs import common
+from sp_jax.models import batch as batch_lib
+from sp_jax.models.adapter import ModelFns
+from sp_jax.models.batch import Batch
 from sp_jax.train import metrics, optim
+from sp_jax.train import state as state_lib
 from sp_jax.train import step as st
 
 # Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
@@ -35,8 +38,8 @@ class Toy(nn.Module):
     @nn.compact
     def __call__(self, batch):
         emb = self.param("embedding", box(nn.initializers.normal(1.0), ("vocab", "embed")), (V, H))
-        h = emb[batch["input_ids"]] + Tower(name="visual")(batch["rgb"]["pixel_values"])
-        h = h + Tower(name="depth_visual")(batch["depth"]["pixel_values"])
+        h = emb[batch.input_ids] + Tower(name="visual")(batch.rgb["pixel_values"])
+        h = h + Tower(name="depth_visual")(batch.depth["pixel_values"])
         w = self.param("mlp", box(nn.initializers.normal(0.2), ("embed", "mlp")), (H, 4 * H))
         return h + jnp.tanh(h @ w) @ w.T
 
@@ -45,7 +48,8 @@ class Toy(nn.Module):
 
 
 MODEL = Toy()
-FNS = st.ModelFns(
+FNS = ModelFns(
+    init=lambda rng: MODEL.init(rng, micro_batch(0))["params"],
     hidden=lambda p, b: MODEL.apply({"params": p}, b),
     head=lambda p: {"embedding": p["embedding"]},
     logits=lambda head, h: MODEL.apply({"params": head}, h, method=Toy.lm_head),
@@ -60,32 +64,27 @@ def micro_batch(seed, b=8, t=16, answers=None):
     answers = [2 + i % 4 for i in range(b)] if answers is None else answers
     for i, n in enumerate(answers):  # the answer sits at the end, before the last token
         loss_mask[i, t - 1 - n : t - 1] = 1
-    return {
-        "input_ids": ids,
-        "attention_mask": np.ones((b, t), np.int32),
-        "positions": np.broadcast_to(np.arange(t, dtype=np.int32), (3, b, t)).copy(),
-        "rgb": {"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
-        "depth": {"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
-        "loss_mask": loss_mask,
-        "targets": np.roll(ids, -1, axis=1),
-    }
+    return Batch(
+        input_ids=ids,
+        attention_mask=np.ones((b, t), np.int32),
+        positions=np.broadcast_to(np.arange(t, dtype=np.int32), (3, b, t)).copy(),
+        rgb={"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
+        depth={"pixel_values": r.normal(size=(b * P, C)).astype(np.float32)},
+        loss_mask=loss_mask,
+        targets=np.roll(ids, -1, axis=1),
+    )
 
 
 def stack(*micros):
-    return jax.tree.map(lambda *xs: np.stack(xs), *micros)
+    return batch_lib.stack(micros)
 
 
 def setup(mesh, rules, total_steps=10):
-    b = micro_batch(0)
-    boxed = jax.eval_shape(MODEL.init, jax.random.key(0), b)["params"]
-    psh = sharding.param_shardings(boxed, mesh)
-    params = jax.jit(lambda: sharding.unbox(MODEL.init(jax.random.key(0), b))["params"], out_shardings=psh)()
-    opt = optim.make_optimizer(params, OPTIM, rules, total_steps)
-    abstract = jax.eval_shape(lambda p: st.init_state(p, opt), params)
-    ssh = st.state_shardings(abstract, psh, opt, mesh)
-    state = jax.jit(lambda p: st.init_state(p, opt), out_shardings=ssh)(params)
-    bsh = jax.tree.map(lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(b, mesh))
-    return opt, state, ssh, bsh
+    """The trainer's state setup (`sp_jax.train.state`) for the toy model, and the stack's batch shardings."""
+    layout = state_lib.state_layout(FNS.init, mesh, OPTIM, rules, total_steps)
+    state = state_lib.fresh_state(layout, state_lib.random_params(layout, FNS.init, 0))
+    bsh = sharding.batch_shardings(stack(micro_batch(0)), mesh, stacked=True)
+    return layout, state, bsh
 
 
 def host(tree):
@@ -93,9 +92,9 @@ def host(tree):
 
 
 def run_steps(mesh, rules, n=3):
-    opt, state, ssh, bsh = setup(mesh, rules)
+    layout, state, bsh = setup(mesh, rules)
     before = host(state.params)
-    fn = st.make_train_step(FNS, opt, ssh, bsh, logits_chunk=4)
+    fn = st.make_train_step(FNS, layout, bsh, logits_chunk=4)
     history = []
     for i in range(n):
         state, m = fn(state, jax.device_put(stack(micro_batch(i)), bsh))
@@ -110,19 +109,19 @@ def reference_loss(params, micro_batches) -> float:
         logits = np.asarray(MODEL.apply({"params": params}, b, method=lambda mdl, x: mdl.lm_head(mdl(x))), np.float64)
         top = logits.max(-1, keepdims=True)
         logp = logits - top - np.log(np.exp(logits - top).sum(-1, keepdims=True))
-        nll = -np.take_along_axis(logp, b["targets"][..., None], -1)[..., 0]
-        nll_sum += (nll * b["loss_mask"]).sum()
-        tokens += b["loss_mask"].sum()
+        nll = -np.take_along_axis(logp, b.targets[..., None], -1)[..., 0]
+        nll_sum += (nll * b.loss_mask).sum()
+        tokens += b.loss_mask.sum()
     return nll_sum / tokens
 
 
 def test_loss_is_answer_only_cross_entropy():
     b = micro_batch(0)
-    opt, state, _, _ = setup(sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), common.STAGE2)
-    grads_fn = st.accumulated_grads(FNS, opt.trainable, chunk=4)
+    layout, state, _ = setup(sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), common.STAGE2)
+    grads_fn = st.accumulated_grads(FNS, layout.opt.trainable, chunk=4)
     _, m = grads_fn(state.params, stack(b))
     assert float(m["loss"]) == pytest.approx(reference_loss(host(state.params), [b]), rel=1e-5)
-    assert float(m["tokens"]) == b["loss_mask"].sum()
+    assert float(m["tokens"]) == b.loss_mask.sum()
 
 
 def test_stage1_moves_only_the_depth_tower():
@@ -157,13 +156,15 @@ def test_sharded_step_equals_single_device():
     batch = stack(*micros)  # grad_accum 2
     results = []
     for mesh in (sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1]), sharding.make_mesh(2, 2, 2)):
-        opt, state, ssh, bsh = setup(mesh, common.STAGE2)
+        layout, state, bsh = setup(mesh, common.STAGE2)
         initial = host(state.params)
+        groups = sharding.batch_shard_count(mesh)
         grads_fn = jax.jit(
-            st.accumulated_grads(FNS, opt.trainable, st.batch_shards(bsh), chunk=4), in_shardings=(ssh.params, bsh)
+            st.accumulated_grads(FNS, layout.opt.trainable, groups, chunk=4),
+            in_shardings=(layout.shardings.params, bsh),
         )
         g, m = grads_fn(state.params, jax.device_put(batch, bsh))
-        fn = st.make_train_step(FNS, opt, ssh, bsh, logits_chunk=4)
+        fn = st.make_train_step(FNS, layout, bsh, logits_chunk=4)
         state, m2 = fn(state, jax.device_put(batch, bsh))
         results.append((host(g), metrics.to_host(m), host(state.params)))
     (g1, m1, p1), (g8, m8, p8) = results
@@ -176,17 +177,17 @@ def test_sharded_step_equals_single_device():
 
 def test_grad_accumulation_equals_one_big_batch():
     mesh = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
-    opt, state, _, _ = setup(mesh, common.STAGE2)
-    grads_fn = jax.jit(st.accumulated_grads(FNS, opt.trainable, chunk=4))
+    layout, state, _ = setup(mesh, common.STAGE2)
+    grads_fn = jax.jit(st.accumulated_grads(FNS, layout.opt.trainable, chunk=4))
     big = micro_batch(5, b=8, answers=[13, 9, 11, 12, 1, 2, 1, 1])  # 45 and 5 supervised tokens in the two halves
     # Split the way the pipeline emits micro-batches: positions on axis 1, packed vision patches per sample.
     halves = [
-        {
-            **{k: big[k][lo : lo + 4] for k in ("input_ids", "attention_mask", "loss_mask", "targets")},
-            "positions": big["positions"][:, lo : lo + 4],
-            "rgb": {"pixel_values": big["rgb"]["pixel_values"][lo * P : (lo + 4) * P]},
-            "depth": {"pixel_values": big["depth"]["pixel_values"][lo * P : (lo + 4) * P]},
-        }
+        big.replace(
+            **{k: getattr(big, k)[lo : lo + 4] for k in ("input_ids", "attention_mask", "loss_mask", "targets")},
+            positions=big.positions[:, lo : lo + 4],
+            rgb={"pixel_values": big.rgb["pixel_values"][lo * P : (lo + 4) * P]},
+            depth={"pixel_values": big.depth["pixel_values"][lo * P : (lo + 4) * P]},
+        )
         for lo in (0, 4)
     ]
     g1, m1 = grads_fn(state.params, stack(big))
@@ -199,9 +200,9 @@ def test_grad_accumulation_equals_one_big_batch():
 
 def test_fsdp8_state_bytes_per_device_from_compiled_step():
     mesh = sharding.make_mesh(1, 8, 1)
-    opt, state, ssh, bsh = setup(mesh, common.STAGE2)
+    layout, state, bsh = setup(mesh, common.STAGE2)
     batch = jax.device_put(stack(micro_batch(0)), bsh)
-    compiled = st.make_train_step(FNS, opt, ssh, bsh).lower(state, batch).compile()
+    compiled = st.make_train_step(FNS, layout, bsh).lower(state, batch).compile()
     batch_bytes = sum(x.addressable_shards[0].data.nbytes for x in jax.tree.leaves(batch))
     per_device = compiled.memory_analysis().argument_size_in_bytes - batch_bytes
     unsharded = sum(x.nbytes for x in jax.tree.leaves(host(state)))
