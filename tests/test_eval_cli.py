@@ -7,12 +7,12 @@ import pytest
 from PIL import Image
 from test_predict import random_params, real_token_config
 
-from sp_jax import cli, points, tokenizer
+from sp_jax import cli, points
 from sp_jax.eval import bench, report
 from sp_jax.eval import run as run_lib
 from sp_jax.generate import SamplingConfig
-from sp_jax.hf.api import Model
-from sp_jax.input_pipeline.processor import ProcessorConfig
+from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
+from sp_jax.sampler import Sampler
 
 
 @pytest.fixture
@@ -125,14 +125,8 @@ def test_batched_left_padded_generation_equals_one_query_at_a_time(bench_file):
     """Greedy answers of a tiny random SpatialPoint: the bench's 4 queries in one left-padded batch (prompts of two
     lengths) equal 4 one-query calls. Padding that leaked into attention, positions or the decode would differ."""
     config = real_token_config("spatialbot")
-    model = Model(config, random_params(config))
-    fn = run_lib.generate_fn_for(
-        model,
-        tokenizer.load_tokenizer(),
-        SamplingConfig(do_sample=False),
-        8,
-        processor_config=ProcessorConfig((32, 32)),
-    )
+    sampler = Sampler(config, random_params(config), Processor(config, ProcessorConfig((32, 32))))
+    fn = run_lib.sampler_generate_fn(sampler, SamplingConfig(do_sample=False), 8)
     queries = bench.load_bench(bench_file)
     assert len({len(q.question) for q in queries}) == 2
     batched = fn(queries)
@@ -167,5 +161,12 @@ def test_model_adapter_end_to_end(bench_file, tmp_path):
     fn = run_lib.sampler_generate_fn(sampler, SamplingConfig(do_sample=False), 4)
     scores = run_lib.run(bench_file, fn, tmp_path / "out", batch_size=2)
     preds = [json.loads(line) for line in (tmp_path / "out" / "predictions.jsonl").read_text().splitlines()]
-    assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"] and all(isinstance(p["text"], str) for p in preds)
-    assert set(scores.metrics) == {"touchable", "air", "missing"}
+    # Each saved answer is the sampler's greedy answer to that query (run() kept ids and answers together), and the
+    # returned scores are `sp-jax eval score` of the saved file.
+    queries = {q.id: q for q in bench.load_bench(bench_file)}
+    assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"]
+    assert [p["text"] for p in preds] == [fn([queries[p["id"]]])[0] for p in preds]
+    out = tmp_path / "rescored.json"
+    argv = ["eval", "score", "--bench", str(bench_file), "--pred", str(tmp_path / "out" / "predictions.jsonl")]
+    assert cli.main([*argv, "--out", str(out)]) == 0
+    assert json.loads(json.dumps(scores.metrics)) == json.loads(out.read_text())

@@ -8,13 +8,15 @@ test_trainer.py runs the whole two-stage recipe on this model (slow); test_train
 import jax
 import numpy as np
 import pytest
-from jax.sharding import NamedSharding, PartitionSpec
 
 from sp_jax import sharding
 from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.configs import common, mini
 from sp_jax.input_pipeline import processor as processor_lib
-from sp_jax.train import optim, trainer
+from sp_jax.models import batch as batch_lib
+from sp_jax.models.adapter import build_model
+from sp_jax.train import optim
+from sp_jax.train import state as state_lib
 from sp_jax.train import step as st
 
 MESH = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
@@ -42,26 +44,15 @@ def batch():
         for i, answer in enumerate(["[(107, 53, 1000)]", "[(207, 103, 1001), (12, 900, 4000)]"])
     ]
     patches = sum(e["rgb"]["pixel_values"].shape[0] for e in examples)
-    micro = processor_lib.collate(examples, cfg.vision, c.data.seq_len, patches)
-    return jax.tree.map(lambda x: np.asarray(x)[None], micro)
+    return batch_lib.stack([processor_lib.collate(examples, cfg.vision, c.data.seq_len, patches)])
 
 
 def setup(c, rules):
-    """(model fns, optimiser, train state, state shardings, batch shardings) of config `c` with parameter groups
-    `rules`, initialised like the trainer (jitted, seed 0)."""
-    cfg = common.model_config_from(c)
-    model = trainer.build_model(cfg)
-    boxed = jax.eval_shape(model.init, jax.random.key(0))
-    psh = sharding.param_shardings(boxed, MESH)
-    params = jax.jit(lambda: sharding.unbox(model.init(jax.random.key(0))), out_shardings=psh)()
-    opt = optim.make_optimizer(params, c.optim, rules, 10)
-    ssh = st.state_shardings(jax.eval_shape(lambda p: st.init_state(p, opt), params), psh, opt, MESH)
-    state = jax.jit(lambda p: st.init_state(p, opt), out_shardings=ssh)(params)
-    return model, opt, state, ssh
-
-
-def batch_shardings(batch):
-    return jax.tree.map(lambda _: NamedSharding(MESH, PartitionSpec()), batch)
+    """(model fns, state layout, fresh train state) of config `c` with parameter groups `rules`, set up like the
+    trainer (`sp_jax.train.state`, seed 0)."""
+    model = build_model(common.model_config_from(c))
+    layout = state_lib.state_layout(model.init, MESH, c.optim, rules, 10)
+    return model, layout, state_lib.fresh_state(layout, state_lib.random_params(layout, model.init, 0))
 
 
 def flat(tree) -> dict[str, np.ndarray]:
@@ -72,10 +63,11 @@ def flat(tree) -> dict[str, np.ndarray]:
 def test_stage1_trains_only_its_tower(batch, variant, tower):
     c = mini.get_config(variant)
     assert ("depth_visual" in str(c.stage1.groups)) == (variant is None)
-    model, opt, state, ssh = setup(c, c.stage1.groups)
+    model, layout, state = setup(c, c.stage1.groups)
     before = flat(state.params)
     assert ("depth_visual/patch_embed/kernel" in before) == (variant is None)
-    step = st.make_train_step(model.fns, opt, ssh, batch_shardings(batch), c.train.logits_chunk)
+    bsh = sharding.batch_shardings(batch, MESH, stacked=True)
+    step = st.make_train_step(model, layout, bsh, c.train.logits_chunk)
     state, metrics = step(state, batch)
     after = flat(state.params)
     assert metrics["tokens"] > 0 and np.isfinite(metrics["loss"])
@@ -101,8 +93,8 @@ def test_bf16_remat_scanned_gradients_match_float32(batch):
     }.items():
         c = mini.get_config()
         c.model.runtime.update(runtime)
-        model, opt, state, _ = setup(c, common.STAGE2)
-        fn = jax.jit(st.accumulated_grads(model.fns, opt.trainable, chunk=c.train.logits_chunk))
+        model, layout, state = setup(c, common.STAGE2)
+        fn = jax.jit(st.accumulated_grads(model, layout.opt.trainable, chunk=c.train.logits_chunk))
         g, m = fn(state.params, batch)
         grads[name], losses[name] = jax.tree.map(np.asarray, g), float(m["loss"])
     assert losses["bf16"] == pytest.approx(losses["f32"], rel=BF16_LOSS_RTOL)
