@@ -1,13 +1,18 @@
-"""Shared bench helpers: threads, machine info, timing, the matmul peak, the spec §8.3 baseline config, the HF twin
-with identical weights, SpatialPoint-shaped batches, and the one-JSON-object output.
+"""Shared bench helpers: the load gate, the roofline (measured matmul peak + memory read bandwidth, per-phase
+floors), threads, machine info, timing, the spec §8.3 baseline config, the HF twin with identical weights,
+SpatialPoint-shaped batches, and the one-JSON-object output.
 
 Every bench prints exactly one JSON object on stdout (progress goes to stderr). Timings are the median of several runs
-after untimed warm-ups; the 1-minute load average is recorded before and after, because the machine these numbers
-come from is a 2-core box shared with other jobs.
+after untimed warm-ups. `BenchRun` records the 1-minute load average before and after: a bench refuses to run when the
+load at start is above `BUSY_LOAD` (a shared machine gives meaningless ratios) unless `--allow-busy` is passed, and
+then the JSON says `"busy": true`. The roofline (docs/performance.md) is measured in the same process: every bench
+reports `roofline_fraction` = floor time / measured time, the floor being the sum over phases of
+max(FLOPs / matmul peak, bytes that must move / read bandwidth).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -110,6 +115,76 @@ def paired_ratio(slow: dict[str, Any], fast: dict[str, Any]) -> float:
     return statistics.median(a / b for a, b in zip(slow["runs_s"], fast["runs_s"], strict=True))
 
 
+# --- the load gate ----------------------------------------------------------------------------------------------------
+
+BUSY_LOAD = 1.0  # 1-minute load average above which a timing on this 2-core machine is not a measurement
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--allow-busy",
+        action="store_true",
+        help=f"run even when the 1-min load at start is > {BUSY_LOAD}; the JSON is then flagged busy (not a result)",
+    )
+
+
+class BenchRun:
+    """One bench invocation: the load gate at start, the load and machine info at the end.
+
+    `BenchRun(name, allow_busy)` reads the 1-minute load average and raises `SystemExit` when it is above `BUSY_LOAD`
+    unless `allow_busy`; `finish(result)` adds the load before/after, the busy flag and the machine, then prints.
+    `timed=False` (a bench that only counts bytes, e.g. from `jax.eval_shape`) records the load but never refuses.
+    """
+
+    def __init__(self, name: str, allow_busy: bool, timed: bool = True):
+        self.name = name
+        self.allow_busy = allow_busy
+        self.load_before = loadavg()
+        self.busy = timed and bool(self.load_before) and self.load_before[0] > BUSY_LOAD
+        if self.busy and not allow_busy:
+            raise SystemExit(
+                f"{name}: 1-minute load average {self.load_before[0]:.2f} > {BUSY_LOAD} at start: the machine is "
+                "busy and the timings would not be a measurement. Rerun on a quiet machine, or pass --allow-busy "
+                "(the JSON is then flagged busy)."
+            )
+        if self.busy:
+            log(f"{name}: load {self.load_before[0]:.2f} > {BUSY_LOAD}: running anyway (--allow-busy); flagged busy")
+
+    def finish(self, result: dict[str, Any]) -> dict[str, Any]:
+        load_after = loadavg()
+        result = {
+            "bench": self.name,
+            **result,
+            "busy": self.busy,
+            "load": {
+                "before": self.load_before,
+                "after": load_after,
+                "threshold": BUSY_LOAD,
+                "busy_at_end": bool(load_after) and load_after[0] > BUSY_LOAD,
+                "allow_busy": self.allow_busy,
+            },
+            "machine": machine_info(),
+        }
+        if self.busy:
+            result["warning"] = "BUSY MACHINE (--allow-busy): these timings and ratios are not measurements"
+        emit(result)
+        return result
+
+
+# --- the roofline -----------------------------------------------------------------------------------------------------
+
+
+def best_time(fn: Callable[[], Any], repeats: int) -> float:
+    """Fastest of `repeats` blocking calls of `fn` (after one untimed call)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
 def matmul_fn(n: int = 2048) -> tuple[Callable[[], Any], float]:
     """A blocking call of a jitted f32 `[n, n] @ [n, n]` (compiled here) and its FLOPs."""
     import jax  # noqa: PLC0415
@@ -122,22 +197,93 @@ def matmul_fn(n: int = 2048) -> tuple[Callable[[], Any], float]:
     return (lambda: f(a, b).block_until_ready()), 2.0 * n**3
 
 
-def matmul_peak(n: int = 2048, repeats: int = 7) -> dict[str, Any]:
-    """Achieved FLOP/s of a jitted f32 `[n, n] @ [n, n]` on the default JAX device: best and median of `repeats`
-    (after 2 warm-ups). The best is the machine's attainable matmul peak (what `fraction_of_peak` divides by)."""
+def read_fns(nbytes: int) -> dict[str, Callable[[], Any]]:
+    """Blocking jitted kernels that read an f32 buffer of `nbytes` once: a sum, and a matrix-vector product over a
+    `[nbytes / 2048, 512]` matrix (the shape of a decode step's LM head)."""
     import jax  # noqa: PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
 
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
-    b = jax.random.normal(jax.random.key(1), (n, n), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
-    t = timeit(lambda: f(a, b).block_until_ready(), warmup=2, repeats=repeats)
-    flops = 2.0 * n**3
+    rows = max(nbytes // (4 * 512), 1)
+    w = jnp.ones((rows, 512), jnp.float32) * 0.5
+    x = jnp.ones((512,), jnp.float32)
+    total = jax.jit(jnp.sum)
+    matvec = jax.jit(lambda a, b: a @ b)
     return {
-        "n": n,
-        "best_flops_per_s": flops / min(t["runs_s"]),
-        "median_flops_per_s": flops / t["median_s"],
+        "sum": lambda: total(w).block_until_ready(),
+        "matvec": lambda: matvec(w, x).block_until_ready(),
     }
+
+
+class Roofline:
+    """The machine's measured roofline: attainable f32 matmul FLOP/s and memory read bytes/s, in this process.
+
+    Both are the best over every `sample()` call (a bench samples between its timed runs and at the end): the floor
+    is computed from the fastest the machine was seen to do, so a loaded moment can lower a fraction, never raise it.
+    """
+
+    def __init__(self, matmul_n: int = 2048, read_bytes: int = 256 * 2**20):
+        self._matmul, self._matmul_flops = matmul_fn(matmul_n)
+        self._reads = read_fns(read_bytes)
+        self._read_bytes = (max(read_bytes // 2048, 1)) * 2048
+        self.matmul_n = matmul_n
+        self.matmul_s: list[float] = []
+        self.read_s: dict[str, list[float]] = {k: [] for k in self._reads}
+
+    def sample(self, repeats: int = 3) -> None:
+        self.matmul_s.append(best_time(self._matmul, repeats))
+        for name, fn in self._reads.items():
+            self.read_s[name].append(best_time(fn, repeats))
+
+    @property
+    def peak_flops(self) -> float:
+        return self._matmul_flops / min(self.matmul_s)
+
+    @property
+    def bandwidth(self) -> float:
+        return self._read_bytes / min(min(t) for t in self.read_s.values())
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "matmul_peak_flops_per_s": self.peak_flops,
+            "read_bandwidth_bytes_per_s": self.bandwidth,
+            "matmul": f"jitted f32 [{self.matmul_n}]^2 @ [{self.matmul_n}]^2, best of {len(self.matmul_s)} samples",
+            "read": f"jitted sum and [rows, 512] @ [512] over {self._read_bytes} B f32, best",
+            "read_bandwidth_by_kernel": {k: self._read_bytes / min(v) for k, v in self.read_s.items()},
+            "samples": len(self.matmul_s),
+        }
+
+    def fraction(self, phases: dict[str, tuple[float, float]], measured_s: float) -> dict[str, Any]:
+        """`phases`: name -> (FLOPs, bytes that must move). Floor = sum over phases of max(FLOPs / peak, bytes /
+        bandwidth); returns the per-phase floors, the floor, and `roofline_fraction` = floor / `measured_s`."""
+        out: dict[str, Any] = {}
+        floor = 0.0
+        for name, (flops, nbytes) in phases.items():
+            compute, memory = flops / self.peak_flops, nbytes / self.bandwidth
+            floor += max(compute, memory)
+            out[name] = {
+                "flops": flops,
+                "bytes": nbytes,
+                "compute_s": compute,
+                "memory_s": memory,
+                "bound": "compute" if compute >= memory else "memory",
+            }
+        return {"phases": out, "floor_s": floor, "measured_s": measured_s, "roofline_fraction": floor / measured_s}
+
+
+def param_bytes(params: Any) -> dict[str, int]:
+    """Bytes of a Qwen3-VL parameter tree by part: `embedding` (the token table, = the tied LM head), `decoder` (the
+    decoder layers and final norm), `lm_head` (untied head, else 0), `vision` (towers) and `total`."""
+    import jax  # noqa: PLC0415
+
+    parts = {"embedding": 0, "decoder": 0, "lm_head": 0, "vision": 0}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        keys = [getattr(k, "key", str(k)) for k in path]
+        if keys[0] == "language_model":
+            part = "embedding" if keys[1] == "embed_tokens" else "decoder"
+        else:
+            part = "lm_head" if keys[0] == "lm_head" else "vision"
+        parts[part] += int(np.prod(leaf.shape)) * np.dtype(leaf.dtype).itemsize
+    return {**parts, "total": sum(parts.values())}
 
 
 def emit(result: dict[str, Any]) -> None:

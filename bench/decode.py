@@ -1,15 +1,23 @@
 """Greedy generation of 32 new tokens: sp-jax (`hf.from_pretrained`-style `Model.generate`, i.e. the jitted prefill +
 `while_loop` decode of `sp_jax.generate`) vs HF transformers `generate` with its KV cache, same weights, same prompts,
-batch 1 and 4. Prints one JSON object `{"batch_1": {...}, "batch_4": {...}, ...}`.
+batch 1, 4 and 16 (an evaluation-sized batch). Prints one JSON object `{"batch_1": {...}, "batch_4": {...}, ...}`.
 
     python bench/decode.py          # spec §8.3 small baseline, one 224x224 image + 33-token instruction (T=92)
-    python bench/decode.py --tiny   # microscopic smoke run
+    python bench/decode.py --tiny --allow-busy   # microscopic smoke run
+
+Refuses to run when the 1-minute load at start is above 1 (`--allow-busy` runs anyway and flags the JSON busy).
 
 Tokens/s = batch x 32 / wall time of one whole `generate` call (prefill included), median after warm-ups. Exactly 32
 tokens are forced on both sides: HF `min_new_tokens=32`, sp-jax `eos_token_id=-1` (an id that never occurs). sp-jax is
 timed twice: `sp_jax_tokens_per_s` through `Model.generate` (numpy in, numpy out, host-side M-RoPE / patch layout and
 shape bucketing included, like HF `generate`), and `sp_jax_jit_tokens_per_s` calling the compiled `generate_jit` on a
 device-resident batch (the loop alone). f32; PyTorch with 2 threads, SDPA attention.
+
+Roofline (docs/performance.md): `roofline_fraction` = floor / measured time of one `Model.generate` call, the floor
+being prefill + 31 decode steps, each phase max(FLOPs / matmul peak, bytes / read bandwidth) with the peak and the
+bandwidth measured in this process. The prefill must read every weight once; a decode step must read the decoder
+layers, the whole tied embedding (the LM head) and the KV cache up to its current length. `jit_roofline_fraction` is
+the same floor over the compiled loop's time, `hf_roofline_fraction` over HF's.
 """
 
 from __future__ import annotations
@@ -25,15 +33,35 @@ import common  # noqa: E402
 NEW_TOKENS = 32
 
 
+def decode_phases(config, parts: dict[str, int], batch: int, prompt: int, patches: int) -> dict[str, tuple]:
+    """(FLOPs, bytes that must move) of one greedy `generate` call: the prefill of `batch` prompts of `prompt` tokens
+    (one image of `patches` patches each) and the `NEW_TOKENS - 1` decode steps (the last new token is never fed)."""
+    t = config.text
+    text = common.text_forward_flops(config, prompt, 1)
+    prefill_flops = batch * (sum(text.values()) + common.vision_forward_flops(config, patches))
+    kv_bytes_per_slot = 2 * t.num_hidden_layers * t.num_key_value_heads * t.head_dim * 4  # f32 keys + values
+    step_flops = step_bytes = 0.0
+    for n in range(1, NEW_TOKENS):
+        cache_len = prompt + n
+        one = common.text_forward_flops(config, 1, 1)
+        attention = 4 * t.num_hidden_layers * t.num_attention_heads * t.head_dim * cache_len
+        step_flops += batch * (one["layers"] + one["lm_head"] + attention)
+        step_bytes += parts["decoder"] + parts["embedding"] + batch * cache_len * kv_bytes_per_slot
+    return {"prefill": (prefill_flops, float(parts["total"])), "decode": (step_flops, step_bytes)}
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tiny", action="store_true", help="microscopic config (smoke test)")
-    p.add_argument("--batches", default="1,4")
+    p.add_argument("--batches", default="1,4,16")
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--instruction-tokens", type=int, default=None)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--matmul-n", type=int, default=None)
+    common.add_common_args(p)
     args = p.parse_args(argv)
+    run = common.BenchRun("decode", args.allow_busy)
     tiny = args.tiny
     image_size = args.image_size or (64 if tiny else 224)
     instr = args.instruction_tokens if args.instruction_tokens is not None else (8 if tiny else 33)
@@ -48,13 +76,15 @@ def main(argv: list[str] | None = None) -> None:
     from sp_jax import generate as gen  # noqa: PLC0415
     from sp_jax.hf.api import Model  # noqa: PLC0415
 
-    load_before = common.loadavg()
     config = common.baseline_config(tiny)
     common.log("building HF model and converting its weights ...")
     hf_model, params, config = common.hf_and_params(config)
     hf_model.eval()
     model = Model(config, jax.device_put(params))
-    result: dict = {"bench": "decode"}
+    parts = common.param_bytes(params)
+    roof = common.Roofline(args.matmul_n or (256 if tiny else 2048), (8 if tiny else 256) * 2**20)
+    roof.sample()
+    result: dict = {}
 
     def run_batch(b: int) -> dict:
         hf_batch = common.spatialpoint_batch(config, b, image_size, instr, 0, seed=b, with_answer=False)
@@ -102,14 +132,21 @@ def main(argv: list[str] | None = None) -> None:
                     pad_token_id=0,
                 )
 
-        common.log(f"batch {b}: sp-jax, sp-jax jit and HF, interleaved ...")
-        t = common.timeit_interleaved({"sp": sp_generate, "jit": sp_jit, "hf": hf_generate}, args.warmup, repeats)
+        common.log(f"batch {b}: sp-jax, sp-jax jit and HF, interleaved (and the roofline kernels) ...")
+        fns = {"sp": sp_generate, "jit": sp_jit, "hf": hf_generate, "roofline": roof.sample}
+        t = common.timeit_interleaved(fns, args.warmup, repeats)
         sp_t, jit_t, hf_t = t["sp"], t["jit"], t["hf"]
         n_prompt = hf_batch["input_ids"].shape[1]
         sp_new, hf_new = out["sp"][:, n_prompt:], out["hf"][:, n_prompt:].numpy()
         assert sp_new.shape == (b, NEW_TOKENS) and hf_new.shape == (b, NEW_TOKENS), (sp_new.shape, hf_new.shape)
         n_tok = b * NEW_TOKENS
+        patches = int(hf_batch["image_grid_thw"].prod(axis=1)[0])
+        phases = decode_phases(config, parts, b, n_prompt, patches)
         return {
+            "roofline_fraction": None,  # filled in main() from the roofline sampled over all batches
+            "jit_roofline_fraction": None,
+            "hf_roofline_fraction": None,
+            "phases": phases,
             "sp_jax_tokens_per_s": n_tok / sp_t["median_s"],
             "hf_tokens_per_s": n_tok / hf_t["median_s"],
             "ratio": hf_t["median_s"] / sp_t["median_s"],
@@ -126,6 +163,16 @@ def main(argv: list[str] | None = None) -> None:
 
     for b in (int(x) for x in args.batches.split(",")):
         result[f"batch_{b}"] = run_batch(b)
+    roof.sample()
+    for r in result.values():
+        phases = r.pop("phases")
+        for key, timing in (
+            ("roofline_fraction", "sp_jax_generate_s"),
+            ("jit_roofline_fraction", "sp_jax_jit_generate_s"),
+            ("hf_roofline_fraction", "hf_generate_s"),
+        ):
+            r[key] = roof.fraction(phases, r[timing]["median_s"])["roofline_fraction"]
+        r["roofline"] = roof.fraction(phases, r["sp_jax_generate_s"]["median_s"])
     result.update(
         config={
             "tiny": tiny,
@@ -141,12 +188,11 @@ def main(argv: list[str] | None = None) -> None:
             "hf_attention": "sdpa",
             "warmup": args.warmup,
             "repeats": repeats,
+            "param_bytes": parts,
         },
-        machine=common.machine_info(),
-        loadavg_before=load_before,
-        loadavg_after=common.loadavg(),
+        roofline=roof.summary(),
     )
-    common.emit(result)
+    run.finish(result)
 
 
 if __name__ == "__main__":

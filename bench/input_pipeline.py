@@ -7,19 +7,26 @@ through the real trainer on a batch held in memory, so the ratio `pipeline / tra
 the step fed (> 1) or the step waits for data (< 1).
 
     python bench/input_pipeline.py [--config demo] [--scenes 12] [--batches 12] [--workers 0,1,2] [--train-steps 6]
+
+Refuses to run when the 1-minute load at start is above 1 (`--allow-busy` runs anyway and flags the JSON busy). No
+roofline: the pipeline is host-side decoding and resizing, not a FLOP- or bandwidth-bound kernel; its figure of merit
+is the ratio to the train step it feeds.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import common  # noqa: E402
 
 
 def pipeline_rate(config, model_cfg, workers: int, batches: int) -> dict[str, float]:
@@ -60,7 +67,7 @@ def train_step_rate(config, model_cfg, stage: int, steps: int, workdir: Path, in
     return config.train.batch_size / statistics.median(times)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="demo", help="configs/<name>.py whose data/train sizes to use")
     parser.add_argument("--scenes", type=int, default=12, help="synthetic scenes in the benchmark data set")
@@ -68,11 +75,13 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=12, help="timed batches per worker count")
     parser.add_argument("--workers", default="0,1,2")
     parser.add_argument("--train-steps", type=int, default=6, help="timed train steps per stage (0: skip the peer)")
-    args = parser.parse_args()
+    common.add_common_args(parser)
+    args = parser.parse_args(argv)
+    bench = common.BenchRun("input_pipeline", args.allow_busy)
     # TFDS and the trainer print progress to stdout; keep stdout for the one JSON object.
     with contextlib.redirect_stdout(sys.stderr):
         out = run(args)
-    print(json.dumps(out))
+    bench.finish(out)
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -89,7 +98,6 @@ def run(args: argparse.Namespace) -> dict:
         records = [s for seed in range(args.scenes) for s in samples.scene_samples(seed, size)]
         config.data.path = str(tfds_builder.write_dataset(Path(tmp), {"train": tfds_builder.samples_source(records)}))
         out = {
-            "bench": "input_pipeline",
             "config": args.config,
             "records": len(records),
             "frame_size": list(size),
@@ -97,8 +105,6 @@ def run(args: argparse.Namespace) -> dict:
             "seq_len": config.data.seq_len,
             "batch_size": config.train.batch_size,
             "depth_input": model_cfg.depth.input,
-            "cpu_count": os.cpu_count(),
-            "load_avg_1m_before": round(os.getloadavg()[0], 2),
             "pipeline": {},
         }
         for w in (int(x) for x in args.workers.split(",")):
@@ -118,7 +124,6 @@ def run(args: argparse.Namespace) -> dict:
                     break
                 out[f"train_step_stage{stage}_samples_per_s"] = round(rate, 2)
                 out[f"ratio_best_pipeline_to_stage{stage}"] = round(best / rate, 2)
-        out["load_avg_1m_after"] = round(os.getloadavg()[0], 2)
     return out
 
 

@@ -151,7 +151,9 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tiny", action="store_true", help="the bench's tiny config only (smoke test)")
     p.add_argument("--compile-demo", action="store_true")
+    common.add_common_args(p)
     args = p.parse_args(argv)
+    run = common.BenchRun("sharding_memory", args.allow_busy, timed=False)
 
     import jax  # noqa: PLC0415
 
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> None:
         configs["4b_spatialpoint"] = four_b.replace(depth={"input": "spatialbot"})  # + the depth tower (dual)
         configs["demo"] = model_config_from(demo.get_config("rgb_only"))
         configs["demo_spatialpoint"] = model_config_from(demo.get_config())
-    result: dict = {"bench": "sharding_memory", "devices": jax.device_count(), "state": "params + AdamW (stage 2)"}
+    result: dict = {"devices": jax.device_count(), "state": "params + AdamW (stage 2)"}
     for name, cfg in configs.items():
         common.log(f"{name}: abstract state ...")
         fsdp = state_memory(cfg, {"data": 1, "fsdp": 8, "tensor": 1})
@@ -191,8 +193,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.compile_demo and not args.tiny:
         common.log("demo: compiling the fsdp-8 train step for XLA's memory analysis ...")
         result["demo_compiled_fsdp8"] = compiled_demo_memory()
-    result["machine"] = common.machine_info()
-    common.emit(result)
+    run.finish(result)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@
 object.
 
     python bench/train_step.py            # spec §8.3 small baseline: B=4, one 224x224 image, T=113, 21 answer tokens
-    python bench/train_step.py --tiny     # microscopic smoke run (seconds)
+    python bench/train_step.py --tiny --allow-busy   # microscopic smoke run (seconds)
+
+Refuses to run when the 1-minute load at start is above 1 (`--allow-busy` runs anyway and flags the JSON busy).
 
 Both sides do the same optimiser step: loss on the answer tokens only (mean over them), global-norm clipping at 1.0,
 AdamW (lr 1e-5, b=(0.9, 0.999), eps 1e-8, no weight decay), f32, RGB-only Qwen3-VL (`depth.input='none'`). PyTorch
@@ -16,6 +18,12 @@ is sp-jax's counted FLOPs per step over its median step time; `matmul_peak_flops
 jitted f32 matmul in the same process (sampled between the timed steps and once more at the end); `fraction_of_peak`
 is their ratio. The sp-jax and HF steps are timed interleaved (one each, repeated) so that load changes on a shared
 machine hit both alike.
+
+Roofline (docs/performance.md): `roofline_fraction` = floor / sp-jax's median step time (`hf_roofline_fraction`: over
+HF's), with two phases: `gradients` (the useful training FLOPs, LM head at the supervised positions only; it must read
+every weight and write every gradient once) and `optimizer` (clip + AdamW: read gradient, parameter, mu, nu and write
+parameter, mu, nu once each: 7 x 4 bytes per trainable parameter), each max(FLOPs / matmul peak, bytes / read
+bandwidth), the peak and bandwidth measured in this process between the timed steps.
 """
 
 from __future__ import annotations
@@ -23,7 +31,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -58,7 +65,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-scan", action="store_true", help="sp-jax runtime.scan_layers=False")
     p.add_argument("--skip-hf", action="store_true", help="sp-jax only (profiling); the ratio keys are null")
     p.add_argument("--profile-dir", default="", help="write a jax.profiler trace of 2 timed sp-jax steps here")
+    common.add_common_args(p)
     args = p.parse_args(argv)
+    run = common.BenchRun("train_step", args.allow_busy)
 
     tiny = args.tiny
     batch = args.batch or (2 if tiny else 4)
@@ -81,7 +90,6 @@ def main(argv: list[str] | None = None) -> None:
     from sp_jax.train.step import init_state, make_train_step, state_shardings  # noqa: PLC0415
     from sp_jax.train.trainer import build_model  # noqa: PLC0415
 
-    load_before = common.loadavg()
     config = common.baseline_config(tiny)
     config = config.replace(runtime={"remat_policy": args.remat, "scan_layers": not args.no_scan})
     common.log("building HF model and converting its weights ...")
@@ -127,7 +135,9 @@ def main(argv: list[str] | None = None) -> None:
             sp_step()
 
     # --- HF transformers + torch AdamW ------------------------------------------------------------------------------
+    roof = common.Roofline(matmul_n, (8 if tiny else 256) * 2**20)
     hf_t, hf_first_loss = None, None
+    fns = {"sp": sp_step, "roofline": roof.sample}
     if not args.skip_hf:
         hf_model.train()
         torch_opt = torch.optim.AdamW(hf_model.parameters(), lr=1e-5, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.0)
@@ -147,47 +157,43 @@ def main(argv: list[str] | None = None) -> None:
         common.log("HF: first step ...")
         hf_step()
         hf_first_loss = losses[0]
-        common.log("sp-jax and HF: warm-up + timed steps, interleaved ...")
-        mm, mm_flops = common.matmul_fn(matmul_n)
-
-        def matmuls():  # the peak, sampled between the steps (best of 3 per slot) so it sees the same load
-            for _ in range(3):
-                t0 = time.perf_counter()
-                mm()
-                mm_best.append(time.perf_counter() - t0)
-
-        mm_best: list[float] = []
-        fns = {"sp": sp_step, "hf": hf_step, "matmul": matmuls}
-        t = common.timeit_interleaved(fns, warmup=max(warmup - 1, 0), repeats=repeats)
-        sp_t, hf_t = t["sp"], t["hf"]
-        interleaved_peak = mm_flops / min(mm_best)
-    else:
-        sp_t = common.timeit(sp_step, warmup=max(warmup - 1, 0), repeats=repeats)
-
-    peak = common.matmul_peak(matmul_n)
-    if hf_t:  # the best of the standalone measurement and the samples taken between the steps
-        peak["interleaved_best_flops_per_s"] = interleaved_peak
-        peak["best_flops_per_s"] = max(peak["best_flops_per_s"], interleaved_peak)
-    load_after = common.loadavg()
+        fns["hf"] = hf_step
+    common.log("sp-jax, HF and the roofline kernels: warm-up + timed runs, interleaved ...")
+    t = common.timeit_interleaved(fns, warmup=max(warmup - 1, 0), repeats=repeats)
+    sp_t, hf_t = t["sp"], t.get("hf")
+    roof.sample()
 
     sp_flops = flops_per_sample(config, seq_len, head_rows, patches)
     hf_flops = flops_per_sample(config, seq_len, seq_len, patches)
     useful = flops_per_sample(config, seq_len, supervised, patches)
     sp_rate = batch / sp_t["median_s"]
     achieved = sp_flops["train"] * batch / sp_t["median_s"]
+    trainable_bytes = sum(
+        int(np.prod(x.shape)) * x.dtype.itemsize
+        for x, t in zip(jax.tree.leaves(params), jax.tree.leaves(opt.trainable), strict=True)
+        if t
+    )
+    param_bytes = common.param_bytes(params)["total"]
+    phases = {
+        "gradients": (useful["train"] * batch, float(param_bytes + trainable_bytes)),
+        "optimizer": (0.0, 7.0 * trainable_bytes),
+    }
+    roofline = roof.fraction(phases, sp_t["median_s"])
     result = {
-        "bench": "train_step",
+        "roofline_fraction": roofline["roofline_fraction"],
+        "hf_roofline_fraction": roof.fraction(phases, hf_t["median_s"])["roofline_fraction"] if hf_t else None,
         "sp_jax_samples_per_s": sp_rate,
         "hf_samples_per_s": batch / hf_t["median_s"] if hf_t else None,
         "ratio": sp_rate / (batch / hf_t["median_s"]) if hf_t else None,
         "achieved_flops_per_s": achieved,
-        "matmul_peak_flops_per_s": peak["best_flops_per_s"],
-        "fraction_of_peak": achieved / peak["best_flops_per_s"],
+        "matmul_peak_flops_per_s": roof.peak_flops,
+        "fraction_of_peak": achieved / roof.peak_flops,
         "ratio_paired_median": common.paired_ratio(hf_t, sp_t) if hf_t else None,
         "sp_jax_step_s": sp_t,
         "hf_step_s": hf_t,
         "hf_achieved_flops_per_s": hf_flops["train"] * batch / hf_t["median_s"] if hf_t else None,
-        "matmul": peak,
+        "roofline": roofline,
+        "machine_roofline": roof.summary(),
         "flops_counted": (
             "spec 7.4, multiply-add=2, train=3x forward; decoder over all T tokens (causal attention S/2 keys), vision "
             "tower over all patches, LM head at sp-jax's supervised rows in logits_chunk chunks (sp_jax) or at all "
@@ -220,12 +226,8 @@ def main(argv: list[str] | None = None) -> None:
             "warmup": warmup,
             "repeats": repeats,
         },
-        "machine": common.machine_info(),
-        "loadavg_before": load_before,
-        "loadavg_after": load_after,
     }
-
-    common.emit(result)
+    run.finish(result)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from sp_jax import sharding
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel
 from sp_jax.models.text import KVCache
@@ -144,9 +145,11 @@ def generate(
     eos_ids: tuple[int, ...],
     pad_id: int,
     sampling: SamplingConfig = SamplingConfig(),
+    mesh: jax.sharding.Mesh | None = None,
 ) -> tuple[Array, Array]:
     """Prefill a left-padded prompt batch and decode up to `max_new_tokens`; jit with the keyword args static
-    (`generate_jit`).
+    (`generate_jit`). With `mesh`, traced under it and the logical-axis rules (the models' activation constraints
+    act).
 
     Args:
       params: the model parameters (plain tree).
@@ -158,6 +161,21 @@ def generate(
     Returns:
       (new tokens [B, max_new_tokens] int32, number of columns filled []), as `decode_loop`.
     """
+    with sharding.logical_rules(mesh):
+        return _generate(params, batch, rope_deltas, rng, config, max_new_tokens, eos_ids, pad_id, sampling)
+
+
+def _generate(
+    params: dict[str, Any],
+    batch: dict[str, Any],
+    rope_deltas: Array,
+    rng: Array,
+    config: ModelConfig,
+    max_new_tokens: int,
+    eos_ids: tuple[int, ...],
+    pad_id: int,
+    sampling: SamplingConfig,
+) -> tuple[Array, Array]:
     model = SpatialPointModel(config)
     b, t = batch["input_ids"].shape
     # The last new token is never fed back, so the cache needs T + max_new_tokens - 1 slots.
@@ -182,4 +200,4 @@ def generate(
     )
 
 
-generate_jit = jax.jit(generate, static_argnames=("config", "max_new_tokens", "eos_ids", "pad_id", "sampling"))
+generate_jit = jax.jit(generate, static_argnames=("config", "max_new_tokens", "eos_ids", "pad_id", "sampling", "mesh"))

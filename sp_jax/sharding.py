@@ -5,6 +5,10 @@ onto the mesh in flax's format (a priority-ordered list of `(logical name, mesh 
 `nn.with_logical_constraint` inside the model (under `nn.logical_axis_rules(LOGICAL_RULES)`) and the parameter
 shardings built here.
 
+The constraints act only while a function is traced under `logical_rules(mesh)` (the abstract mesh and this table);
+the train step, the model's logits and generation enter it inside their jitted bodies, so their activations are laid
+out as the table says rather than as XLA would guess from the parameter shardings.
+
 Resolution follows flax (rules are tried in order; a mesh axis is used at most once per array) with one addition for
 parameters: a rule applies to a dimension only if the dimension's size is divisible by the mesh axes' total size. A
 dimension that no rule can take stays replicated, and later "fallback" rules give its mesh axis to another dimension
@@ -14,7 +18,8 @@ config, and `replicated_fraction` reports what that costs.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import contextlib
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -84,6 +89,21 @@ def make_mesh(data: int = 1, fsdp: int = -1, tensor: int = 1, devices: Sequence[
     if int(np.prod(sizes)) != len(devices):
         raise ValueError(f"make_mesh: data*fsdp*tensor = {int(np.prod(sizes))} but {len(devices)} devices given")
     return Mesh(np.asarray(devices).reshape(sizes), MESH_AXES)
+
+
+@contextlib.contextmanager
+def logical_rules(mesh: Mesh | None, rules: Sequence[tuple[str, MeshAxes]] = LOGICAL_RULES) -> Iterator[None]:
+    """Trace-time context under which the models' `nn.with_logical_constraint` calls act: `mesh` as the abstract
+    mesh (allowed inside `jax.jit`, unlike `jax.set_mesh`) and the logical-axis `rules`. `mesh=None`: no constraints.
+
+    Enter it inside the jitted function, so that the constraints are part of the traced program whatever context the
+    caller has.
+    """
+    if mesh is None:
+        yield
+        return
+    with jax.sharding.use_abstract_mesh(mesh.abstract_mesh), nn.logical_axis_rules(rules):
+        yield
 
 
 def _axes_size(mesh: Mesh, axes: MeshAxes) -> int:

@@ -1,4 +1,5 @@
-"""Mesh, the rules table (divisibility fallback), the 4B replication budget, sharded forward = unsharded."""
+"""Mesh, the rules table (divisibility fallback), the 4B replication budget, sharded forward = unsharded, and live
+activation sharding: the compiled train step on fsdp 4 x tensor 2 lays its named activations out as the rules say."""
 
 from __future__ import annotations
 
@@ -7,13 +8,17 @@ import jax
 import numpy as np
 import pytest
 from hf_reference import tiny_config
-from jax.sharding import PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 from paths import REFERENCE_4B, needs_reference_4b
 
 from sp_jax import sharding
+from sp_jax.configs.common import STAGE2
 from sp_jax.hf import checkpoint
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, init_params
+from sp_jax.train import optim
+from sp_jax.train import step as st
+from sp_jax.train.trainer import build_model
 
 
 def _abstract(config: ModelConfig):
@@ -82,32 +87,137 @@ def test_shard_batch():
         sharding.shard_batch({"input_ids": np.zeros((3, 8), np.int32)}, mesh)
 
 
-def test_sharded_forward_with_activation_constraints_equals_unsharded():
-    """The decoder under the rules table (params and batch sharded, activations constrained) = single-device.
-
-    Text only: the vision tower's multi-dim `DenseGeneral` kernels cannot take their logical constraint under a global
-    mesh yet (flax constrains the flattened init shape); the sharded vision path is covered by test_hf_api (params
-    sharded, no activation constraints).
-    """
-    config = tiny_config(tie_word_embeddings=False)
-    model = SpatialPointModel(config)
-    boxed = jax.jit(lambda key: init_params(config, key))(jax.random.key(0))  # jitted: eager init is slow
-    params = sharding.unbox(boxed)
-    b, t = 4, 12
+def _text_batch(b: int = 4, t: int = 12) -> dict[str, np.ndarray]:
     ids = np.random.default_rng(0).integers(0, 400, (b, t)).astype(np.int32)
     mask = np.ones((b, t), np.int32)
     mask[1, :5] = 0  # left padding in one row
-    batch = {
+    return {
         "input_ids": ids,
         "attention_mask": mask,
         "positions": (np.cumsum(mask, axis=1) - 1).clip(0)[None].repeat(3, 0).astype(np.int32),
     }
-    forward = jax.jit(lambda p, x: model.apply({"params": p}, model.apply({"params": p}, x), method="logits"))
-    want = np.asarray(forward(params, batch))
+
+
+def test_sharded_forward_with_activation_constraints_equals_unsharded():
+    """The decoder traced under `sharding.logical_rules` (params and batch sharded, activations constrained) =
+    single-device, and the constraints are in the traced program."""
+    config = tiny_config(tie_word_embeddings=False)
+    model = SpatialPointModel(config)
+    boxed = jax.jit(lambda key: init_params(config, key))(jax.random.key(0))  # jitted: eager init is slow
+    params = sharding.unbox(boxed)
+    batch = _text_batch()
     mesh = sharding.make_mesh(data=2, fsdp=2, tensor=2)
-    shards = sharding.param_shardings(boxed, mesh)
-    with jax.set_mesh(mesh), nn.logical_axis_rules(sharding.LOGICAL_RULES):
-        got = forward(jax.device_put(params, shards), sharding.shard_batch(batch, mesh))
+
+    def forward(p, x, mesh=None):
+        with sharding.logical_rules(mesh):
+            return model.apply({"params": p}, model.apply({"params": p}, x), method="logits")
+
+    want = np.asarray(jax.jit(forward)(params, batch))
+    sharded = jax.jit(lambda p, x: forward(p, x, mesh))
+    args = jax.device_put(params, sharding.param_shardings(boxed, mesh)), sharding.shard_batch(batch, mesh)
+    assert "sharding_constraint" in sharded.lower(*args).as_text()
+    got = sharded(*args)
     assert got.sharding.spec[0] == ("data", "fsdp")
     np.testing.assert_allclose(np.asarray(got), want, atol=1e-5, rtol=0)
     assert np.abs(want).max() > 0.1
+
+
+# --- live activation sharding in the compiled train step --------------------------------------------------------------
+
+OPTIM = dict(lr=1e-3, warmup_frac=0.0, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0)
+# Named intermediates of the decoder, with the logical axes the models constrain them to (models/text.py): the
+# attention output entering o_proj [B, T, N, H] and every decoder layer's output [B, T, D].
+NAMED_ACTIVATIONS = {
+    "o_proj input": ("batch", "length", "act_heads", None),
+    "decoder layer output": ("batch", "length", "act_embed"),
+}
+
+
+def _spec_of(spec: PartitionSpec, ndim: int, mesh, keep_trivial: bool = False) -> tuple:
+    """A spec as a full-length tuple of mesh-axis tuples, size-1 mesh axes dropped unless `keep_trivial` (the
+    partitioner reports P('fsdp') for P(('data', 'fsdp'), None, None) when data = 1)."""
+    spec = list(spec) + [None] * (ndim - len(spec))
+    axes = [() if a is None else (a,) if isinstance(a, str) else tuple(a) for a in spec]
+    return tuple(tuple(a for a in dim if keep_trivial or mesh.shape[a] > 1) for dim in axes)
+
+
+def _capture_activations(seen: dict):
+    """A flax method interceptor recording the shape and the compiled sharding of the named intermediates (via
+    `jax.debug.inspect_array_sharding`, which reports the partitioner's choice for that value)."""
+
+    def record(name, x):
+        jax.debug.inspect_array_sharding(x, callback=lambda s: seen.setdefault(name, (x.shape, s.spec)))
+
+    def interceptor(next_fun, args, kwargs, context):
+        module = context.module
+        if context.method_name == "__call__" and module.name == "o_proj":
+            record("o_proj input", args[0])
+        out = next_fun(*args, **kwargs)
+        if context.method_name == "__call__" and type(module).__name__ == "_DecoderLayer":
+            record("decoder layer output", out[0])
+        return out
+
+    return nn.intercept_methods(interceptor)
+
+
+def _train_setup(config, mesh, batch):
+    model = build_model(config)
+    boxed = jax.eval_shape(model.init, jax.random.key(0))
+    param_sh = sharding.param_shardings(boxed, mesh)
+    params = jax.jit(lambda k: sharding.unbox(model.init(k)), out_shardings=param_sh)(jax.random.key(0))
+    opt = optim.make_optimizer(sharding.unbox(boxed), OPTIM, STAGE2, total_steps=10)
+    abstract = jax.eval_shape(lambda p: st.init_state(p, opt), sharding.unbox(boxed))
+    state_sh = st.state_shardings(abstract, param_sh, opt, mesh)
+    state = jax.jit(lambda p: st.init_state(p, opt), out_shardings=state_sh)(params)
+    batch_sh = jax.tree.map(
+        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(batch, mesh)
+    )
+    step = st.make_train_step(model.fns, opt, state_sh, batch_sh, logits_chunk=8)
+    stacked = jax.device_put(jax.tree.map(lambda x: np.asarray(x)[None], batch), batch_sh)
+    return step, state, stacked
+
+
+def test_train_step_activations_follow_the_rules_and_match_unsharded():
+    """fsdp 4 x tensor 2: the compiled step's named activations are sharded as the rules table resolves their logical
+    axes (batch over fsdp, heads over tensor), the traced program carries the constraints, and the loss and updated
+    parameters equal a one-device run."""
+    config = tiny_config()
+    batch = _text_batch(b=4, t=12)
+    targets = np.roll(batch["input_ids"], -1, axis=1)
+    loss_mask = np.zeros(targets.shape, np.float32)
+    loss_mask[:, 6:-1] = 1
+    batch |= {"targets": targets, "loss_mask": loss_mask}
+
+    single = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
+    step, state, stacked = _train_setup(config, single, batch)
+    want_state, want = step(state, stacked)
+    want_params = jax.tree.map(np.asarray, want_state.params)
+
+    mesh = sharding.make_mesh(data=1, fsdp=4, tensor=2)
+    step, state, stacked = _train_setup(config, mesh, batch)
+    seen: dict = {}
+    with _capture_activations(seen):
+        lowered = step.lower(state, stacked)
+        lowered.compile()
+    text = lowered.as_text()
+    compiled = {}
+    for name, logical in NAMED_ACTIVATIONS.items():
+        shape, spec = seen[name]
+        expected = sharding.logical_to_spec(logical, shape, mesh)  # the rules table's resolution
+        compiled[name] = _spec_of(spec, len(shape), mesh)
+        assert compiled[name] == _spec_of(expected, len(shape), mesh), (name, spec, expected)
+        # The constraint itself is in the traced program (not merely inferred from the parameter shardings).
+        dims = _spec_of(expected, len(shape), mesh, keep_trivial=True)
+        constraint = ", ".join("{" + ", ".join(f'"{a}"' for a in axes) + "}" for axes in dims)
+        assert "sharding_constraint %" in text and f"[{constraint}]>" in text, (name, constraint)
+    assert compiled["o_proj input"] == (("fsdp",), (), ("tensor",), ())
+    assert compiled["decoder layer output"] == (("fsdp",), (), ())
+
+    got_state, got = step(state, stacked)
+    np.testing.assert_allclose(float(got["loss"]), float(want["loss"]), rtol=1e-6)
+    np.testing.assert_allclose(float(got["grad_norm"]), float(want["grad_norm"]), rtol=1e-5)
+    assert float(got["tokens"]) == float(want["tokens"]) == loss_mask.sum()
+    # AdamW's first update is ~lr * sign(g) (lr 1e-3): 1e-5 allows a near-zero gradient's sign, not a wrong step.
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(np.asarray(a), b, atol=1e-5, rtol=0), got_state.params, want_params
+    )

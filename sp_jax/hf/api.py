@@ -68,9 +68,12 @@ class Model:
         self.generation_config = dict(generation_config or checkpoint.generation_config_dict(config))
         self.mesh = mesh
         module = SpatialPointModel(config)
-        self._logits_fn = jax.jit(
-            lambda p, batch: module.apply({"params": p}, module.apply({"params": p}, batch), method="logits")
-        )
+
+        def logits(p: dict[str, Any], batch: dict[str, Any]) -> jax.Array:
+            with sharding.logical_rules(mesh):  # the model's activation constraints act on a mesh
+                return module.apply({"params": p}, module.apply({"params": p}, batch), method="logits")
+
+        self._logits_fn = jax.jit(logits)
 
     # --- host-side inputs ------------------------------------------------------------------------------------------
 
@@ -249,6 +252,7 @@ class Model:
             eos_ids=eos_ids,
             pad_id=int(pad),
             sampling=sampling,
+            mesh=self.mesh,
         )
         new = np.asarray(tokens)[:, : int(length)]
         return np.concatenate([ids.astype(new.dtype), new], axis=1)

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from sp_jax import sharding
 from sp_jax.train import loss
 from sp_jax.train.optim import Optimizer
 
@@ -136,11 +137,18 @@ def make_train_step(
 ) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
     """`train_step(state, batch) -> (state, metrics)`, jitted with explicit shardings, donating `state`.
 
-    `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time).
+    `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time). The step
+    is traced under the mesh and the logical-axis rules (`sharding.logical_rules`), so the models' activation
+    constraints act.
     """
     grads_fn = accumulated_grads(fns, opt.trainable, batch_shards(batch_shardings), logits_chunk)
+    mesh = jax.tree.leaves(shardings)[0].mesh
 
     def step(state: TrainState, batch: Batch):
+        with sharding.logical_rules(mesh):
+            return update(state, batch)
+
+    def update(state: TrainState, batch: Batch):
         grads, metrics = grads_fn(state.params, batch)
         updates, opt_state = opt.tx.update(grads, state.opt_state, state.params)
         # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
@@ -148,7 +156,7 @@ def make_train_step(
         metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
-    replicated = NamedSharding(jax.tree.leaves(shardings)[0].mesh, PartitionSpec())
+    replicated = NamedSharding(mesh, PartitionSpec())
     return jax.jit(
         step,
         in_shardings=(shardings, batch_shardings),
