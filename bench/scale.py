@@ -52,11 +52,13 @@ GIB = 2**30
 BUDGETS_GIB = (16, 32, 80)
 
 
-def abstract_batch(cfg, accum: int, micro: int, seq_len: int, image_size: int) -> dict:
-    """ShapeDtypeStructs of the `[A, ...]` stacked batch: `accum` micro-batches of `micro` samples, one image (and one
-    depth image when depth is on) of `image_size`² per sample."""
+def abstract_batch(cfg, accum: int, micro: int, seq_len: int, image_size: int):
+    """ShapeDtypeStructs of the `[A, ...]` stacked `Batch`: `accum` micro-batches of `micro` samples, one image (and
+    one depth image when depth is on) of `image_size`² per sample."""
     import jax  # noqa: PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
+
+    from sp_jax.models.batch import Batch  # noqa: PLC0415
 
     s = jax.ShapeDtypeStruct
     patches = micro * (image_size // cfg.vision.patch_size) ** 2
@@ -70,69 +72,54 @@ def abstract_batch(cfg, accum: int, micro: int, seq_len: int, image_size: int) -
             "segment_ids": s((accum, patches), jnp.int32),
         }
 
-    batch = {
-        "input_ids": s((accum, micro, seq_len), jnp.int32),
-        "attention_mask": s((accum, micro, seq_len), jnp.int32),
-        "positions": s((accum, 3, micro, seq_len), jnp.int32),
-        "loss_mask": s((accum, micro, seq_len), jnp.float32),
-        "targets": s((accum, micro, seq_len), jnp.int32),
-        "rgb": images(),
-    }
-    if cfg.depth.enabled:
-        batch["depth"] = images()
-    return batch
+    tokens = (accum, micro, seq_len)
+    return Batch(
+        input_ids=s(tokens, jnp.int32),
+        attention_mask=s(tokens, jnp.int32),
+        positions=s((accum, 3, micro, seq_len), jnp.int32),
+        rgb=images(),
+        depth=images() if cfg.depth.enabled else None,
+        loss_mask=s(tokens, jnp.float32),
+        targets=s(tokens, jnp.int32),
+    )
 
 
-def compiled_step(cfg, optim_cfg, mesh_sizes: dict, batch: dict, logits_chunk: int) -> dict:
+def compiled_step(cfg, optim_cfg, mesh_sizes: dict, batch, logits_chunk: int) -> dict:
     """Lower + compile the train step on the abstract state and batch; XLA's per-device memory and cost."""
     import jax  # noqa: PLC0415
-    from jax.sharding import NamedSharding, PartitionSpec  # noqa: PLC0415
+    from jax.sharding import NamedSharding  # noqa: PLC0415
 
     from sp_jax import sharding  # noqa: PLC0415
     from sp_jax.configs.common import STAGE2  # noqa: PLC0415
-    from sp_jax.train import optim  # noqa: PLC0415
-    from sp_jax.train.step import init_state, make_train_step, state_shardings  # noqa: PLC0415
-    from sp_jax.train.trainer import build_model  # noqa: PLC0415
+    from sp_jax.models.adapter import build_model  # noqa: PLC0415
+    from sp_jax.train.state import state_layout  # noqa: PLC0415
+    from sp_jax.train.step import make_train_step  # noqa: PLC0415
 
     mesh = sharding.make_mesh(**mesh_sizes)
     model = build_model(cfg)
-    boxed = jax.eval_shape(model.init, jax.random.key(0))
-    param_sh = sharding.param_shardings(boxed, mesh)
-    abstract_params = sharding.unbox(boxed)
-    opt = optim.make_optimizer(abstract_params, optim_cfg, STAGE2, total_steps=1000)
-    abstract_state = jax.eval_shape(lambda p: init_state(p, opt), abstract_params)
-    state_sh = state_shardings(abstract_state, param_sh, opt, mesh)
-    micro = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), batch)
-    batch_sh = jax.tree.map(
-        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(micro, mesh)
-    )
-    step = make_train_step(model.fns, opt, state_sh, batch_sh, logits_chunk)
+    layout = state_layout(model.init, mesh, optim_cfg, STAGE2, total_steps=1000)
+    batch_sh = sharding.batch_shardings(batch, mesh, stacked=True)
+    step = make_train_step(model, layout, batch_sh, logits_chunk)
     with_sh = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
     t0 = time.perf_counter()
-    compiled = step.lower(jax.tree.map(with_sh, abstract_state, state_sh), jax.tree.map(with_sh, batch, batch_sh))
-    compiled = compiled.compile()
+    compiled = step.lower(layout.target, jax.tree.map(with_sh, batch, batch_sh)).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list | tuple) else cost
 
     def device0_bytes(tree, shardings) -> int:
-        leaves, shards = (
-            jax.tree.leaves(tree),
-            jax.tree.leaves(shardings, is_leaf=lambda x: isinstance(x, NamedSharding)),
-        )
+        leaves = jax.tree.leaves(tree)
+        shards = jax.tree.leaves(shardings, is_leaf=lambda x: isinstance(x, NamedSharding))
         return sum(math.prod(s.shard_shape(x.shape)) * x.dtype.itemsize for x, s in zip(leaves, shards, strict=True))
 
-    params_bytes = device0_bytes(abstract_state.params, state_sh.params)
-    opt_bytes = device0_bytes(abstract_state.opt_state, state_sh.opt_state)
-    batch_bytes = device0_bytes(batch, batch_sh)
     args, temp = int(mem.argument_size_in_bytes), int(mem.temp_size_in_bytes)
     out, alias = int(mem.output_size_in_bytes), int(mem.alias_size_in_bytes)
     peak = args + temp + out - alias
     return {
-        "params_bytes": params_bytes,
-        "opt_state_bytes": opt_bytes,
-        "batch_bytes": batch_bytes,
+        "params_bytes": device0_bytes(layout.abstract.params, layout.shardings.params),
+        "opt_state_bytes": device0_bytes(layout.abstract.opt_state, layout.shardings.opt_state),
+        "batch_bytes": device0_bytes(batch, batch_sh),
         "argument_bytes": args,
         "temp_bytes": temp,
         "output_bytes": out,

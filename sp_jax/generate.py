@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from sp_jax import sharding
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel
 from sp_jax.models.text import KVCache
@@ -136,7 +137,7 @@ def decode_loop(
 
 def generate(
     params: dict[str, Any],
-    batch: dict[str, Any],
+    batch: Batch,
     rope_deltas: Array,
     rng: Array,
     *,
@@ -153,8 +154,8 @@ def generate(
 
     Args:
       params: the model parameters (plain tree).
-      batch: the batch contract (`input_ids`, `attention_mask`, `positions` and optionally `rgb`); the last column
-        must be a real token of every row.
+      batch: the model inputs (`input_ids`, `attention_mask`, `positions` and optionally `rgb` / `depth`); the last
+        column must be a real token of every row.
       rope_deltas: [B, 1] from `input_pipeline.positions.rope_index`.
       rng: PRNG key for sampling.
 
@@ -167,7 +168,7 @@ def generate(
 
 def _generate(
     params: dict[str, Any],
-    batch: dict[str, Any],
+    batch: Batch,
     rope_deltas: Array,
     rng: Array,
     config: ModelConfig,
@@ -177,12 +178,12 @@ def _generate(
     sampling: SamplingConfig,
 ) -> tuple[Array, Array]:
     model = SpatialPointModel(config)
-    b, t = batch["input_ids"].shape
+    b, t = batch.input_ids.shape
     # The last new token is never fed back, so the cache needs T + max_new_tokens - 1 slots.
     cache = KVCache.init(config, b, t + max_new_tokens - 1, jnp.dtype(config.runtime.dtype))
     variables = {"params": params}
     first, cache = model.apply(variables, batch, cache, method="prefill")
-    lengths = jnp.sum(batch["attention_mask"] != 0, axis=-1).astype(jnp.int32)
+    lengths = jnp.sum(batch.attention_mask != 0, axis=-1).astype(jnp.int32)
 
     def step(tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
         return model.apply(variables, tokens, jnp.broadcast_to(positions, (3, b)), cache, method="decode_step")

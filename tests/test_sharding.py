@@ -8,17 +8,18 @@ import jax
 import numpy as np
 import pytest
 from hf_reference import tiny_config
-from jax.sharding import NamedSharding, PartitionSpec
+from jax.sharding import PartitionSpec
 from paths import REFERENCE_4B, needs_reference_4b
 
 from sp_jax import sharding
 from sp_jax.configs.common import STAGE2
 from sp_jax.hf import checkpoint
+from sp_jax.models.adapter import build_model
+from sp_jax.models.batch import Batch, stack
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, init_params
-from sp_jax.train import optim
+from sp_jax.train import state as state_lib
 from sp_jax.train import step as st
-from sp_jax.train.trainer import build_model
 
 
 def _abstract(config: ModelConfig):
@@ -74,28 +75,32 @@ def test_4b_fits_the_replication_budget():
 
 def test_shard_batch():
     mesh = sharding.make_mesh(data=2, fsdp=2, tensor=2)
-    batch = {
-        "input_ids": np.zeros((4, 8), np.int32),
-        "positions": np.zeros((3, 4, 8), np.int32),
-        "rgb": {"segment_ids": np.zeros(16, np.int32)},
-    }
+    batch = Batch(
+        input_ids=np.zeros((4, 8), np.int32),
+        attention_mask=np.ones((4, 8), np.int32),
+        positions=np.zeros((3, 4, 8), np.int32),
+        rgb={"segment_ids": np.zeros(16, np.int32)},
+    )
     out = sharding.shard_batch(batch, mesh)
-    assert out["input_ids"].sharding.spec == PartitionSpec(("data", "fsdp"), None)
-    assert out["positions"].sharding.spec == PartitionSpec(None, ("data", "fsdp"), None)
-    assert out["rgb"]["segment_ids"].sharding.is_fully_replicated
-    with pytest.raises(ValueError, match=r"batch\['input_ids'\]: batch size 3 not divisible by data\*fsdp = 4"):
-        sharding.shard_batch({"input_ids": np.zeros((3, 8), np.int32)}, mesh)
+    assert out.input_ids.sharding.spec == PartitionSpec(("data", "fsdp"), None)
+    assert out.positions.sharding.spec == PartitionSpec(None, ("data", "fsdp"), None)
+    assert out.rgb["segment_ids"].sharding.is_fully_replicated
+    assert out.depth is None and out.loss_mask is None
+    stacked = sharding.batch_shardings(stack([batch, batch]), mesh, stacked=True)
+    assert stacked.positions.spec == PartitionSpec(None, None, ("data", "fsdp"), None)
+    with pytest.raises(ValueError, match=r"batch.input_ids: batch size 3 not divisible by data\*fsdp = 4"):
+        sharding.shard_batch(Batch(np.zeros((3, 8), np.int32), np.zeros((3, 8), np.int32), np.zeros((3, 3, 8))), mesh)
 
 
 def _text_batch(b: int = 4, t: int = 12) -> dict[str, np.ndarray]:
     ids = np.random.default_rng(0).integers(0, 400, (b, t)).astype(np.int32)
     mask = np.ones((b, t), np.int32)
     mask[1, :5] = 0  # left padding in one row
-    return {
-        "input_ids": ids,
-        "attention_mask": mask,
-        "positions": (np.cumsum(mask, axis=1) - 1).clip(0)[None].repeat(3, 0).astype(np.int32),
-    }
+    return Batch(
+        input_ids=ids,
+        attention_mask=mask,
+        positions=(np.cumsum(mask, axis=1) - 1).clip(0)[None].repeat(3, 0).astype(np.int32),
+    )
 
 
 def test_sharded_forward_with_activation_constraints_equals_unsharded():
@@ -160,21 +165,14 @@ def _capture_activations(seen: dict):
     return nn.intercept_methods(interceptor)
 
 
-def _train_setup(config, mesh, batch):
+def _train_setup(config, mesh, batch: Batch):
     model = build_model(config)
-    boxed = jax.eval_shape(model.init, jax.random.key(0))
-    param_sh = sharding.param_shardings(boxed, mesh)
-    params = jax.jit(lambda k: sharding.unbox(model.init(k)), out_shardings=param_sh)(jax.random.key(0))
-    opt = optim.make_optimizer(sharding.unbox(boxed), OPTIM, STAGE2, total_steps=10)
-    abstract = jax.eval_shape(lambda p: st.init_state(p, opt), sharding.unbox(boxed))
-    state_sh = st.state_shardings(abstract, param_sh, opt, mesh)
-    state = jax.jit(lambda p: st.init_state(p, opt), out_shardings=state_sh)(params)
-    batch_sh = jax.tree.map(
-        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(batch, mesh)
-    )
-    step = st.make_train_step(model.fns, opt, state_sh, batch_sh, logits_chunk=8)
-    stacked = jax.device_put(jax.tree.map(lambda x: np.asarray(x)[None], batch), batch_sh)
-    return step, state, stacked
+    layout = state_lib.state_layout(model.init, mesh, OPTIM, STAGE2, total_steps=10)
+    state = state_lib.fresh_state(layout, state_lib.random_params(layout, model.init, 0))
+    stacked = stack([batch])
+    batch_sh = sharding.batch_shardings(stacked, mesh, stacked=True)
+    step = st.make_train_step(model, layout, batch_sh, logits_chunk=8)
+    return step, state, jax.device_put(stacked, batch_sh)
 
 
 def test_train_step_activations_follow_the_rules_and_match_unsharded():
@@ -183,10 +181,10 @@ def test_train_step_activations_follow_the_rules_and_match_unsharded():
     parameters equal a one-device run."""
     config = tiny_config()
     batch = _text_batch(b=4, t=12)
-    targets = np.roll(batch["input_ids"], -1, axis=1)
+    targets = np.roll(batch.input_ids, -1, axis=1)
     loss_mask = np.zeros(targets.shape, np.float32)
     loss_mask[:, 6:-1] = 1
-    batch |= {"targets": targets, "loss_mask": loss_mask}
+    batch = batch.replace(targets=targets, loss_mask=loss_mask)
 
     single = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
     step, state, stacked = _train_setup(config, single, batch)
