@@ -102,3 +102,20 @@ def test_rows_not_a_multiple_of_the_chunk_are_refused(inputs):
         loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, rows, t, weights, counts)
     with pytest.raises(ValueError, match="not a multiple of the chunk 3"):  # the gradient path checks too
         jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, r, t, weights, counts)[0])(rows)
+
+
+def test_bf16_hidden_states_get_bf16_gradients_through_a_bf16_model(inputs):
+    """Under bf16 compute the hidden states are bf16: the loss's cotangent must keep that dtype, or the backward of the
+    model that produced them mixes bf16 and f32 (the 4B config's train step failed to trace)."""
+    hidden, w, mask, targets = inputs
+    scale = jnp.ones((H,), jnp.float32)
+
+    def total(scale, w):  # a bf16 layer (norm-like scale) in front of the loss, as the decoder's final norm is
+        h = hidden.astype(jnp.bfloat16) * scale.astype(jnp.bfloat16)
+        return chunked(w.astype(jnp.bfloat16), h, mask, targets, 1, 4)[0].astype(jnp.float32)
+
+    g_scale, g_w = jax.jit(jax.grad(total, argnums=(0, 1)))(scale, w)
+    want = jax.grad(lambda s, w: reference(w, hidden * s, mask, targets)[0], argnums=(0, 1))(scale, w)
+    assert g_scale.dtype == jnp.float32 and g_w.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(g_w), np.asarray(want[1]), rtol=0.05, atol=0.05)
+    np.testing.assert_allclose(np.asarray(g_scale), np.asarray(want[0]), rtol=0.05, atol=0.5)
