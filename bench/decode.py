@@ -36,14 +36,16 @@ NEW_TOKENS = 32
 def decode_phases(config, parts: dict[str, int], batch: int, prompt: int, patches: int) -> dict[str, tuple]:
     """(FLOPs, bytes that must move) of one greedy `generate` call: the prefill of `batch` prompts of `prompt` tokens
     (one image of `patches` patches each) and the `NEW_TOKENS - 1` decode steps (the last new token is never fed)."""
+    from sp_jax.train import metrics  # noqa: PLC0415  (jax only after the arguments are parsed)
+
     t = config.text
-    text = common.text_forward_flops(config, prompt, 1)
-    prefill_flops = batch * (sum(text.values()) + common.vision_forward_flops(config, patches))
+    text = metrics.text_forward_flops(config, prompt, 1)
+    prefill_flops = batch * (sum(text.values()) + metrics.vision_forward_flops(config.vision, patches))
     kv_bytes_per_slot = 2 * t.num_hidden_layers * t.num_key_value_heads * t.head_dim * 4  # f32 keys + values
     step_flops = step_bytes = 0.0
     for n in range(1, NEW_TOKENS):
         cache_len = prompt + n
-        one = common.text_forward_flops(config, 1, 1)
+        one = metrics.text_forward_flops(config, 1, 1)
         attention = 4 * t.num_hidden_layers * t.num_attention_heads * t.head_dim * cache_len
         step_flops += batch * (one["layers"] + one["lm_head"] + attention)
         step_bytes += parts["decoder"] + parts["embedding"] + batch * cache_len * kv_bytes_per_slot

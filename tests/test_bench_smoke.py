@@ -110,3 +110,15 @@ def test_roofline_fraction_is_the_sum_of_phase_floors_over_the_time():
     # a: max(2 s compute, 1 s memory) = 2 s; b: max(0.1 s, 3 s) = 3 s.
     assert out["phases"]["a"]["bound"] == "compute" and out["phases"]["b"]["bound"] == "memory"
     assert out["floor_s"] == pytest.approx(5.0) and out["roofline_fraction"] == pytest.approx(0.5)
+
+
+def test_scale_bench(capsys):
+    """The compile-only scale table on the tiny config (bf16 compute): one mesh x remat cell."""
+    r = run_bench("scale", capsys, "--meshes", "fsdp4_tensor2", "--remat", "full")
+    cell = r["cells"]["fsdp4_tensor2/full"]
+    assert cell["mesh"] == {"data": 1, "fsdp": 4, "tensor": 2} and r["dtype"]["compute"] == "bfloat16"
+    # The state is an argument of the step: XLA's argument bytes hold at least the param + optimiser shards.
+    assert cell["argument_bytes"] >= cell["params_bytes"] + cell["opt_state_bytes"] > 0
+    assert cell["peak_bytes"] >= cell["argument_bytes"] and cell["temp_bytes"] > 0
+    assert set(cell["fits_gib"]) == {"16", "32", "80"}
+    assert r["tokens_per_step"] == 8 * 32 and positive(r["flops_per_token"])
