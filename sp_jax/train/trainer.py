@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from sp_jax import sharding
 from sp_jax.configs.common import model_config_from
+from sp_jax.errors import UserError
 from sp_jax.hf import checkpoint as hf_checkpoint
 from sp_jax.input_pipeline import pipeline
 from sp_jax.models import model as model_lib
@@ -91,25 +92,46 @@ def check_lengths(micro: Batch, config: ml_collections.ConfigDict) -> None:
     """Host-side checks the jitted step cannot make: static length and supervised positions per row."""
     seq_len, k = config.data.seq_len, config.data.max_answer_tokens
     if micro.input_ids.shape[1] != seq_len:
-        raise ValueError(f"batch sequence length {micro.input_ids.shape[1]} != config.data.seq_len {seq_len}")
+        raise UserError(f"batch sequence length {micro.input_ids.shape[1]} != config.data.seq_len {seq_len}")
     counts = (np.asarray(micro.loss_mask) > 0).sum(axis=1)
     if counts.max(initial=0) > k:
         row = int(counts.argmax())
-        raise ValueError(f"row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k}")
+        raise UserError(
+            f"row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k} "
+            "(raise --config.data.max_answer_tokens)"
+        )
+
+
+def _positive_int(config: ml_collections.ConfigDict, key: str) -> int:
+    section, _, leaf = key.rpartition(".")
+    value = config[section][leaf]
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise UserError(f"config.{key} = {value!r}: expected a positive integer")
+    return value
 
 
 def check_config(config: ml_collections.ConfigDict) -> int:
-    """Refuse a stage the config cannot run; returns the per-process micro-batch size."""
-    stage, tc = config.train.stage, config.train
+    """Refuse a stage the config cannot run, before anything is built; returns the per-process micro-batch size."""
+    stage = config.train.stage
     if stage not in (1, 2):
-        raise ValueError(f"config.train.stage = {stage!r}; expected 1 or 2")
+        raise UserError(f"config.train.stage = {stage!r}; expected 1 or 2")
     if stage == 1 and model_config_from(config).depth.input == "none":
-        raise ValueError("stage 1 trains only the depth tower, and this config is RGB-only (model.depth.input='none')")
-    if tc.batch_size % tc.grad_accum:
-        raise ValueError(f"config.train.batch_size {tc.batch_size} not divisible by grad_accum {tc.grad_accum}")
-    micro = tc.batch_size // tc.grad_accum
-    if micro % jax.process_count():
-        raise ValueError(f"micro-batch {micro} not divisible by {jax.process_count()} processes")
+        raise UserError("stage 1 trains only the depth tower, and this config is RGB-only (model.depth.input='none')")
+    batch, accum = _positive_int(config, "train.batch_size"), _positive_int(config, "train.grad_accum")
+    for key in ("data.seq_len", "data.max_answer_tokens", "train.log_every", "train.ckpt_every"):
+        _positive_int(config, key)
+    if batch % accum:
+        raise UserError(f"config.train.batch_size = {batch} is not divisible by config.train.grad_accum = {accum}")
+    try:
+        mesh = sharding.make_mesh(**config.mesh)
+    except ValueError as e:
+        raise UserError(f"config.mesh: {e}") from e
+    micro, batch_devices = batch // accum, mesh.shape["data"] * mesh.shape["fsdp"]
+    if micro % jax.process_count() or micro % batch_devices:
+        raise UserError(
+            f"config.train.batch_size / grad_accum = {micro} (the micro-batch) must be divisible by the "
+            f"{batch_devices} devices of the mesh's data x fsdp axes and by {jax.process_count()} process(es)"
+        )
     return micro // jax.process_count()
 
 
@@ -188,7 +210,7 @@ def _checked_micro_batches(data: Data, model: ModelFns, config: ml_collections.C
             check_lengths(mb, config)
             model.check_batch(mb)
         except ValueError as e:
-            raise ValueError(f"step {step}: {e}") from e
+            raise UserError(f"step {step}: {e}") from e
     return micros
 
 
@@ -211,7 +233,7 @@ def train(
     ckpt = checkpoint.Checkpointer(workdir / "checkpoints", keep=tc.keep, async_save=tc.async_checkpoint)
     saved_step = ckpt.latest_step()
     if saved_step is not None and (saved_stage := ckpt.saved_config(saved_step)["train"]["stage"]) != stage:
-        raise ValueError(
+        raise UserError(
             f"{workdir}: holds a stage-{saved_stage} checkpoint (step {saved_step}); a resume cannot cross stages. "
             f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
         )
@@ -280,7 +302,7 @@ def initial_params(config: ml_collections.ConfigDict, model: ModelFns, layout: S
         return checkpoint.restore_params(Path(tc.init_from) / "checkpoints", target_params)
     if tc.stage == 2 and model_config_from(config).depth.enabled:
         # An RGB-only model has no stage 1; a SpatialPoint model's stage 2 must not silently start untrained.
-        raise ValueError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
+        raise UserError("stage 2 needs config.train.init_from = a stage-1 workdir (its parameters start stage 2)")
     if config.model.init:
         return pretrained_params(config.model.init, model_config_from(config), layout.param_shardings, target_params)
     return random_params(layout, model.init, tc.seed)
@@ -302,7 +324,7 @@ def pretrained_params(path: str | Path, model_cfg: ModelConfig, param_sh: Any, t
         else model_cfg
     )
     if source_cfg.depth.enabled and not model_cfg.depth.enabled:
-        raise ValueError(f"{path}: a SpatialPoint checkpoint cannot start this config's RGB-only model")
+        raise UserError(f"{path}: a SpatialPoint checkpoint cannot start this config's RGB-only model")
     if hf_checkpoint.is_sp_jax_folder(path):
         _, params = hf_checkpoint.load_sp_jax_folder(path, shardings=param_sh)
     else:
