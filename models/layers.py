@@ -8,6 +8,9 @@ H head dim.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -127,3 +130,22 @@ def remat(module: type[nn.Module], policy: str, prevent_cse: bool = True) -> typ
     if policy not in policies:
         raise ValueError(f"runtime.remat_policy = {policy!r}; expected one of {REMAT_POLICIES}")
     return nn.remat(module, policy=policies[policy], prevent_cse=prevent_cse)
+
+
+def unrolled_scan(
+    module: nn.Module, stacked_params: Any, carry: Any, xs: Any, *broadcast: Any, method: Callable | None = None
+) -> tuple[Any, Any]:
+    """What `nn.scan(..., variable_axes={"params": 0}, in_axes=(0, nn.broadcast, ...))` computes, as a Python loop
+    over the leading `layers` axis of `stacked_params` (`runtime.scan_layers=False`: one tree for both).
+
+    `module` is detached (`parent=None`) and applied functionally to each slice: `(carry, xs[i], *broadcast) ->
+    (carry, y_i)` (its `__call__`, or `method(module, ...)`). Returns the last carry and the `y_i` stacked.
+    """
+    n = jax.tree.leaves(stacked_params)[0].shape[0]
+    ys = []
+    for i in range(n):
+        take = lambda a, i=i: a[i]
+        params = jax.tree.map(take, stacked_params)
+        carry, y = module.apply({"params": params}, carry, jax.tree.map(take, xs), *broadcast, method=method)
+        ys.append(y)
+    return carry, jax.tree.map(lambda *a: jnp.stack(a), *ys)

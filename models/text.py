@@ -26,7 +26,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from sp_jax.models.config import ModelConfig, TextConfig
-from sp_jax.models.layers import Einsum, RMSNorm, apply_rope, attention, causal_mask, remat, segment_mask
+from sp_jax.models.layers import (
+    Einsum,
+    RMSNorm,
+    apply_rope,
+    attention,
+    causal_mask,
+    remat,
+    segment_mask,
+    unrolled_scan,
+)
 
 Array = jax.Array
 _INIT = nn.initializers.normal(0.02)  # HF initializer_range
@@ -233,12 +242,5 @@ class TextDecoder(nn.Module):
 
     def _unrolled(self, h: Array, layer_ids: Array, kv: Any, shared: dict[str, Any]) -> tuple[Array, Any]:
         """The scan's body applied layer by layer to slices of the same stacked `layers/` parameters."""
-        stacked = self.variables["params"]["layers"]
         layer = _layer_class(self.config)(self.config, parent=None)  # a detached copy, applied functionally
-        outs = []
-        for i in range(self.config.text.num_hidden_layers):
-            take = lambda x, i=i: x[i]
-            layer_kv = None if kv is None else jax.tree.map(take, kv)
-            h, layer_kv = layer.apply({"params": jax.tree.map(take, stacked)}, h, (layer_ids[i], layer_kv), shared)
-            outs.append(layer_kv)
-        return h, None if kv is None else jax.tree.map(lambda *xs: jnp.stack(xs), *outs)
+        return unrolled_scan(layer, self.variables["params"]["layers"], h, (layer_ids, kv), shared)

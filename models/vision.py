@@ -6,8 +6,9 @@ merge-block-major); output is the final merger's tokens `[N/4, O]` and one DeepS
 
 Blocks run under `nn.scan` over the stacked `blocks/*` parameters (leading `layers` axis). The hidden states DeepStack
 needs are kept in a `[K, N, D]` scan carry that is overwritten at the chosen layers, so memory never grows with depth.
-With `runtime.scan_layers=False` the same stacked tree is sliced and each block applied in a Python loop (parameters
-are always created by the scanned definition, so the tree never depends on the flag).
+With `runtime.scan_layers=False` the same scan body runs in a Python loop over slices of the stacked tree
+(`layers.unrolled_scan`; parameters are always created by the scanned definition, so the tree never depends on the
+flag).
 
 Einsum/shape letters: N patches, M = N/m^2 merged tokens, D vision width, O output width (text hidden), nv heads,
 dv head dim, Iv MLP width, K DeepStack layers, L blocks.
@@ -237,17 +238,22 @@ class VisionTower(nn.Module):
             )
             (x, ds), _ = scan(self.blocks, (x, ds), jnp.arange(v.depth), cos, sin, mask)
             return x, ds
-        # Unscanned: slice the stacked tree layer by layer and apply an unbound block to each slice;
-        # prevent_cse keeps XLA from merging the remat recomputation away outside a loop.
-        block_cls = layers.remat(_Block, rt.remat_policy, prevent_cse=True)
-        block = block_cls(v, dtype=self._dtype, param_dtype=self._param_dtype, parent=None)
-        stacked = nn.meta.unbox(self.variables["params"]["blocks"])
-        outputs = []
-        for i in range(v.depth):
-            x = block.apply({"params": jax.tree.map(lambda a, i=i: a[i], stacked)}, x, cos, sin, mask)
-            if i in ds_layers:
-                outputs.append(x)
-        return x, (jnp.stack(outputs) if outputs else ds)
+        # Unscanned: the same body over slices of the stacked tree; prevent_cse keeps XLA from merging the remat
+        # recomputation away outside a loop.
+        block = layers.remat(_Block, rt.remat_policy, prevent_cse=True)(
+            v, dtype=self._dtype, param_dtype=self._param_dtype, parent=None
+        )
+        (x, ds), _ = layers.unrolled_scan(
+            block,
+            nn.meta.unbox(self.variables["params"]["blocks"]),
+            (x, ds),
+            jnp.arange(v.depth),
+            cos,
+            sin,
+            mask,
+            method=lambda blk, carry, layer, cos, sin, mask: _scan_body(blk, carry, layer, cos, sin, mask, ds_layers),
+        )
+        return x, ds
 
     def hidden_states(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
         """→ (last block output `[N, D]`, outputs of blocks `deepstack_visual_indexes` `[K, N, D]`)."""

@@ -182,6 +182,8 @@ class Sampler:
         rows that stopped early are padded with `pad_id`. `batch.rope_deltas` continue the M-RoPE positions."""
         if max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+        if batch.rope_deltas is None:
+            raise ValueError("batch.rope_deltas: needed to continue the M-RoPE positions (collate sets them)")
         if (np.asarray(batch.attention_mask)[:, -1] == 0).any():
             raise ValueError("generate expects left padding: the last column of attention_mask must be 1 in every row")
         tokens, length = gen.generate_jit(

@@ -24,6 +24,7 @@ from hf_reference import tiny_config, tiny_hf_model
 from sp_jax.hf import checkpoint
 from sp_jax.hf.torch_spatialpoint import SpatialPointForConditionalGeneration
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig, collate
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, check_batch, depth_tower_from_rgb, example_batch, init_params
 from sp_jax.models.vision import VisionTower
@@ -142,7 +143,7 @@ def examples(config: ModelConfig, tokenizer, frames) -> list[dict]:
     ]
 
 
-def batch_for(config: ModelConfig, tokenizer, frames) -> dict:
+def batch_for(config: ModelConfig, tokenizer, frames) -> Batch:
     """Two samples of different lengths, left padded (the generation layout)."""
     return collate(examples(config, tokenizer, frames), config.vision, padding_side="left", pad_token_id=151643)
 
