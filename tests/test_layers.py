@@ -17,7 +17,11 @@ PACKAGES["configs"] = "sp_jax.configs"
 
 # Lowest first. A module may import its own layer and the layers below it.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("leaves", ("sp_jax.geometry", "sp_jax.points", "sp_jax.depth", "sp_jax.tokenizer", "sp_jax.eval.bench")),
+    (
+        "leaves",
+        ("sp_jax.errors", "sp_jax.files", "sp_jax.geometry", "sp_jax.points", "sp_jax.depth", "sp_jax.tokenizer"),
+    ),
+    ("bench files", ("sp_jax.eval.bench",)),
     ("models", ("sp_jax.models", "sp_jax.configs")),
     (
         "pipeline",
