@@ -107,18 +107,18 @@ def test_rows_not_a_multiple_of_the_chunk_are_refused(inputs):
         jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, r, t, weights, counts)[0])(rows)
 
 
-def test_bf16_rows_get_a_bf16_gradient_close_to_float32(inputs):
-    """Under bf16 compute the hidden rows are bf16: their cotangent must be bf16 too (a float32 one broke the
-    backward pass of the bf16 model: `lax.mul` of bfloat16 and float32), and close to the float32 gradient."""
+def test_bf16_hidden_states_get_bf16_gradients_through_a_bf16_model(inputs):
+    """Under bf16 compute the hidden states are bf16: the loss's cotangent must keep that dtype, or the backward of the
+    model that produced them mixes bf16 and f32 (the 4B config's train step failed to trace)."""
     hidden, w, mask, targets = inputs
-    bf16_logits = lambda head, h: jnp.einsum("gch,vh->gcv", h, head["w"].astype(h.dtype))
+    scale = jnp.ones((H,), jnp.float32)
 
-    def ce(w_, h):
-        rows, t, weights, counts = loss.supervised_rows(h, mask, targets, groups=2, chunk=4)
-        return loss.chunked_cross_entropy(bf16_logits, 4, {"w": w_}, rows, t, weights, counts)[0]
+    def total(scale, w):  # a bf16 layer (norm-like scale) in front of the loss, as the decoder's final norm is
+        h = hidden.astype(jnp.bfloat16) * scale.astype(jnp.bfloat16)
+        return chunked(w.astype(jnp.bfloat16), h, mask, targets, 1, 4)[0].astype(jnp.float32)
 
-    g_w, g_h = jax.grad(lambda w_, h: 2.0 * ce(w_, h), argnums=(0, 1))(w, hidden.astype(jnp.bfloat16))
-    assert g_h.dtype == jnp.bfloat16 and g_w.dtype == jnp.float32
-    ref_w, ref_h = jax.grad(lambda *a: 2.0 * reference(*a, mask, targets)[0], argnums=(0, 1))(w, hidden)
-    np.testing.assert_allclose(np.asarray(g_h, np.float32), ref_h, rtol=0, atol=0.05 * float(jnp.abs(ref_h).max()))
-    np.testing.assert_allclose(g_w, ref_w, rtol=0, atol=0.05 * float(jnp.abs(ref_w).max()))
+    g_scale, g_w = jax.jit(jax.grad(total, argnums=(0, 1)))(scale, w)
+    want = jax.grad(lambda s, w: reference(w, hidden * s, mask, targets)[0], argnums=(0, 1))(scale, w)
+    assert g_scale.dtype == jnp.float32 and g_w.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(g_w), np.asarray(want[1]), rtol=0.05, atol=0.05)
+    np.testing.assert_allclose(np.asarray(g_scale), np.asarray(want[0]), rtol=0.05, atol=0.5)

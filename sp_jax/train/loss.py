@@ -143,13 +143,10 @@ def _backward(logits_fn, chunk, residuals, cotangents):
     g = cotangents[0]  # the correct count is piecewise constant
     if isinstance(g, jax.custom_derivatives.SymbolicZero):
         g = jnp.zeros((), jnp.float32)
-    # Cotangents keep their primal's dtype (bf16 rows under bf16 compute; `g` is float32).
-    head_ct = (
-        jax.tree.map(jnp.zeros_like, head)
-        if d_head is None
-        else jax.tree.map(lambda d: (d * g).astype(d.dtype), d_head)
-    )
-    rows_ct = None if d_rows is None else (d_rows * g).astype(d_rows.dtype)
+    # Cotangents keep their primal's dtype (the f32 loss scale must not widen bf16 rows: the backward would mix dtypes).
+    scale = lambda d: (d * g).astype(d.dtype)
+    head_ct = jax.tree.map(jnp.zeros_like, head) if d_head is None else jax.tree.map(scale, d_head)
+    rows_ct = None if d_rows is None else scale(d_rows)
     return head_ct, rows_ct, None, None, None
 
 
