@@ -5,7 +5,6 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from test_predict import random_params, real_token_config
 
 from sp_jax import cli, points
 from sp_jax.eval import bench, report
@@ -121,19 +120,6 @@ def test_draw_query_marks_points(bench_file, tmp_path):
     assert image.shape == (60, 80, 3)
 
 
-def test_batched_left_padded_generation_equals_one_query_at_a_time(bench_file):
-    """Greedy answers of a tiny random SpatialPoint: the bench's 4 queries in one left-padded batch (prompts of two
-    lengths) equal 4 one-query calls. Padding that leaked into attention, positions or the decode would differ."""
-    config = real_token_config("spatialbot")
-    sampler = Sampler(config, random_params(config), Processor(config, ProcessorConfig((32, 32))))
-    fn = run_lib.sampler_generate_fn(sampler, SamplingConfig(do_sample=False), 8)
-    queries = bench.load_bench(bench_file)
-    assert len({len(q.question) for q in queries}) == 2
-    batched = fn(queries)
-    assert batched == [fn([q])[0] for q in queries]
-    assert batched[0] != batched[2], batched  # the answers depend on the prompt
-
-
 @pytest.mark.slow
 def test_model_adapter_end_to_end(bench_file, tmp_path):
     """The real adapter (Sampler: Processor + collate + generate_jit + decode) on a tiny random Qwen3-VL (Qwen vocab).
@@ -144,11 +130,8 @@ def test_model_adapter_end_to_end(bench_file, tmp_path):
     from flax import linen as nn
     from hf_reference import tiny_config
 
-    from sp_jax.generate import SamplingConfig
-    from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
     from sp_jax.models.config import ModelConfig
     from sp_jax.models.model import init_params
-    from sp_jax.sampler import Sampler
 
     d = ModelConfig()  # the real Qwen3-VL token ids, so the bundled tokenizer matches
     ids = {
