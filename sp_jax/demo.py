@@ -34,13 +34,11 @@ from typing import Any
 
 import ml_collections
 import numpy as np
-from PIL import Image, ImageDraw
 
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval import metrics as metrics_lib
 from sp_jax.eval import report as report_lib
 from sp_jax.eval.bench import Query
-from sp_jax.eval.grounding import summary as grounding_summary
 from sp_jax.train.cli import apply_overrides, load_config_file
 
 # (section, key path, label, higher is better): the numbers the trained model must beat the baseline on.
@@ -52,7 +50,6 @@ HEADLINE: tuple[tuple[str, str, str, bool], ...] = (
     ("air", "FullPt", "air FullPt", True),
     ("air", "MeanErr_cm", "air MeanErr (cm)", False),
 )
-_COLORS = ((40, 110, 255), (230, 90, 20), (40, 170, 60), (160, 60, 200))
 
 
 def default_config_path() -> str:
@@ -69,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bench-scenes", type=int, default=30, help="scenes held out as the bench")
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--eval-batch-size", type=int, default=8)
+    p.add_argument("--curve-queries", type=int, default=32, help="bench queries of the held-out learning curves")
     p.add_argument("--examples", type=int, default=2, help="drawn bench queries per category in the report")
     return p
 
@@ -104,19 +102,72 @@ def stage_config(config: ml_collections.ConfigDict, stage: int, init_from: Path 
     return c
 
 
-def train_variant(config: ml_collections.ConfigDict, vdir: Path) -> tuple[Any, int]:
-    """Stage 1 (depth variants only) then stage 2; returns (final params, final step of stage 2)."""
+def train_variant(config: ml_collections.ConfigDict, vdir: Path, queries: Sequence[Query]) -> tuple[Any, int]:
+    """Stage 1 (depth variants only) then stage 2; returns (final params, final step of stage 2). Every
+    `train.eval_every` steps the held-out curves (`curves_hook`) join the stage's metrics.jsonl."""
     from sp_jax.configs.common import model_config_from  # noqa: PLC0415
     from sp_jax.train.trainer import train  # noqa: PLC0415
 
+    hooks = (curves_hook(config, queries),) if config.train.eval_every else ()
     init_from = None
     if model_config_from(config).depth.enabled:
         print(f"== {vdir.name}: stage 1 (depth tower only)", flush=True)
-        _check_preempted(train(stage_config(config, 1, None), vdir / "stage1"))
+        _check_preempted(train(stage_config(config, 1, None), vdir / "stage1", hooks=hooks))
         init_from = vdir / "stage1"
     print(f"== {vdir.name}: stage 2 (everything)", flush=True)
-    result = _check_preempted(train(stage_config(config, 2, init_from), vdir / "stage2"))
+    result = _check_preempted(train(stage_config(config, 2, init_from), vdir / "stage2", hooks=hooks))
     return result.state.params, int(result.state.step)
+
+
+def curve_queries(queries: Sequence[Query], n: int) -> list[Query]:
+    """`n` bench queries evenly spread over the bench (so over scenes, kinds and categories)."""
+    return [queries[i] for i in sorted(set(np.linspace(0, len(queries) - 1, n).round().astype(int).tolist()))]
+
+
+def curves_hook(config: ml_collections.ConfigDict, queries: Sequence[Query]) -> Any:
+    """A trainer hook: on `queries` (held out), the teacher-forced answer loss and token
+    accuracy with their own images, the loss with another scene's (image dependence), and the rms of the image /
+    depth features entering the LM vs the text embeddings (`sp_jax.eval.grounding`), as `heldout/...` and
+    `features/...` metrics. The batches are built once; each call is forward passes only."""
+    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
+    from sp_jax.eval import grounding  # noqa: PLC0415
+
+    model_config = model_config_from(config)
+    pairs = grounding.paired_batches(model_config, queries, processor_config(config))
+    held_out = grounding.HeldOut(model_config, pairs, config.train.logits_chunk)
+
+    def hook(step: int, state: Any) -> dict[str, float]:
+        out = {f"heldout/{k}": v for k, v in held_out(state.params).items() if k != "tokens"}
+        rms = grounding.feature_rms(model_config, state.params, pairs[0][0])
+        return out | {f"features/{k}": v for k, v in rms.items()}
+
+    return hook
+
+
+def probe_of(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, queries: Sequence[Query]) -> dict:
+    """`sp_jax.eval.grounding.location_probe` on the bench images, at the random init and with the trained
+    parameters (cached per step in `vdir/eval/probe.json`)."""
+    import jax  # noqa: PLC0415
+
+    from sp_jax import sharding  # noqa: PLC0415
+    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
+    from sp_jax.eval import grounding  # noqa: PLC0415
+    from sp_jax.models import model as model_lib  # noqa: PLC0415
+
+    path = vdir / "eval" / "probe.json"
+    if path.exists() and (done := json.loads(path.read_text())).get("step") == step:
+        return done["result"]
+    model_config = model_config_from(config)
+    # one query per bench image: the probe reads images only
+    images = list({q.image: q for q in queries}.values())
+    batches = [own for own, _ in grounding.paired_batches(model_config, images, processor_config(config))]
+    init = jax.jit(lambda r: sharding.unbox(model_lib.init_params(model_config, r)))(jax.random.key(config.train.seed))
+    result = {
+        "init": grounding.location_probe(model_config, init, batches),
+        "trained": grounding.location_probe(model_config, params, batches),
+    }
+    path.write_text(json.dumps({"step": step, "result": result}) + "\n")
+    return result
 
 
 class Preempted(Exception):
@@ -269,51 +320,81 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
 
 
-def loss_curves(vdir: Path) -> dict[str, list[tuple[float, float]]]:
-    """Per stage, (global step, loss) from the trainer's metrics.jsonl; stage 2 is drawn after stage 1's steps."""
-    curves, offset = {}, 0
+def stage_rows(vdir: Path) -> list[tuple[str, int, list[dict[str, Any]]]]:
+    """Per stage: (name, step offset, metrics.jsonl rows, last line per step winning): stage 2 is drawn after
+    stage 1's steps."""
+    out, offset = [], 0
     for stage in ("stage1", "stage2"):
-        rows = {r["step"]: r["loss"] for r in _read_jsonl(vdir / stage / "metrics.jsonl") if "loss" in r}
-        if rows:  # a resumed stage appends; the last line per step wins
-            curves[f"{vdir.name} {stage}"] = [(offset + s, rows[s]) for s in sorted(rows)]
-            offset += max(rows)
-    return curves
+        by_step: dict[int, dict[str, Any]] = {}
+        for r in _read_jsonl(vdir / stage / "metrics.jsonl"):
+            by_step.setdefault(r["step"], {}).update(r)  # a resumed stage appends; hooks log their own lines
+        if by_step:
+            out.append((stage, offset, [by_step[k] for k in sorted(by_step)]))
+            offset += max(by_step)
+    return out
 
 
-def plot_lines(series: dict[str, list[tuple[float, float]]], path: Path, title: str, size=(720, 400)) -> None:
-    """A PIL line chart with a log-scale y axis (losses span decades), ticks and a legend."""
-    w, h = size
-    left, right, top, bottom = 60, w - 20, 30, h - 40
-    img = Image.new("RGB", size, "white")
-    draw = ImageDraw.Draw(img)
-    xs = [x for pts in series.values() for x, _ in pts] or [0.0, 1.0]
-    ys = [math.log10(max(y, 1e-6)) for pts in series.values() for _, y in pts] or [0.0, 1.0]
-    x0, x1 = min(xs), max(max(xs), min(xs) + 1)
-    y0, y1 = math.floor(min(ys) * 2) / 2, math.ceil(max(ys) * 2) / 2 + (0.5 if min(ys) == max(ys) else 0)
+def _series(rows: list[dict[str, Any]], key: str, offset: int) -> tuple[list[int], list[float]]:
+    pts = [(offset + r["step"], r[key]) for r in rows if key in r]
+    return [x for x, _ in pts], [y for _, y in pts]
 
-    def px(x: float, y: float) -> tuple[float, float]:
-        ly = math.log10(max(y, 1e-6))
-        return left + (right - left) * (x - x0) / (x1 - x0), bottom - (bottom - top) * (ly - y0) / (y1 - y0)
 
-    for i in range(int(round((y1 - y0) / 0.5)) + 1):  # grid line every half decade
-        ly = y0 + 0.5 * i
-        yy = bottom - (bottom - top) * (ly - y0) / (y1 - y0)
-        draw.line([(left, yy), (right, yy)], fill=(225, 225, 225))
-        draw.text((4, yy - 6), f"{10**ly:.3g}", fill="black")
-    for i in range(6):
-        xx = left + (right - left) * i / 5
-        draw.text((xx - 10, bottom + 6), f"{x0 + (x1 - x0) * i / 5:.3g}", fill="black")
-    draw.rectangle([left, top, right, bottom], outline="black")
-    for i, (name, pts) in enumerate(series.items()):
-        color = _COLORS[i % len(_COLORS)]
-        if len(pts) > 1:
-            draw.line([px(x, y) for x, y in pts], fill=color, width=2)
-        ly = top + 12 + 14 * i
-        draw.line([(right - 200, ly), (right - 180, ly)], fill=color, width=2)  # PIL's default font has no dash
-        draw.text((right - 175, ly - 6), name, fill=color)
-    draw.text((left, 8), title, fill="black")
-    draw.text(((left + right) // 2 - 20, h - 18), "step", fill="black")
-    img.save(path)
+def plot_curves(variants: Sequence[str], workdir: Path, fig_dir: Path) -> list[str]:
+    """`loss.png` (training loss and held-out answer CE with own / other images), `accuracy.png` (token accuracy),
+    `dependence.png` (the held-out image-dependence gap) and `norms.png` (per-group gradient norms); returns the
+    file names written."""
+    import matplotlib  # noqa: PLC0415  (only the report draws)
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    ce = [("loss", "train"), ("heldout/own_ce", "held-out, own image"), ("heldout/other_ce", "held-out, other image")]
+    panels = {
+        "loss.png": ("answer cross-entropy (nats/token)", ce, True),
+        "accuracy.png": (
+            "token accuracy",
+            [("token_accuracy", "train"), ("heldout/token_accuracy", "held-out")],
+            False,
+        ),
+        "dependence.png": ("image dependence: held-out CE(other) - CE(own)", [("heldout/gap", "gap")], False),
+    }
+    written = []
+    runs = {n: stage_rows(workdir / n) for n in variants}
+    for file, (title, keys, log) in panels.items():
+        fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+        for n, stages in runs.items():
+            for stage, offset, rows in stages:
+                for key, label in keys:
+                    xs, ys = _series(rows, key, offset)
+                    if xs:
+                        ax.plot(xs, ys, marker="." if len(xs) < 40 else None, label=f"{n} {stage} {label}")
+        if not ax.lines:
+            plt.close(fig)
+            continue
+        ax.set(title=title, xlabel="step (stage 2 continues after stage 1)")
+        if log:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(fig_dir / file)
+        plt.close(fig)
+        written.append(file)
+    fig, axes = plt.subplots(1, len(runs), figsize=(8 * len(runs), 4.5), dpi=100, squeeze=False)
+    for ax, (n, stages) in zip(axes[0], runs.items(), strict=True):
+        keys = sorted({k for _, _, rows in stages for r in rows for k in r if k.startswith("grad_norm/")})
+        for key in keys:
+            for stage, offset, rows in stages:
+                xs, ys = _series(rows, key, offset)
+                if any(ys):
+                    ax.plot(xs, ys, label=f"{key.split('/')[1]} ({stage})")
+        ax.set(title=f"{n}: gradient norm per parameter group", xlabel="step", yscale="log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(fig_dir / "norms.png")
+    plt.close(fig)
+    return [*written, "norms.png"]
 
 
 def draw_examples(scores: dict[str, metrics_lib.Scores], fig_dir: Path, per_category: int) -> list[str]:
@@ -342,21 +423,27 @@ def draw_examples(scores: dict[str, metrics_lib.Scores], fig_dir: Path, per_cate
     return lines
 
 
+def _probe_text(r: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:.2f}" for k, v in r.items())
+
+
 def write_report(
     workdir: Path,
     config: ml_collections.ConfigDict,
     scores: dict[str, metrics_lib.Scores],
     dependence: dict[str, dict[str, float]],
+    probes: dict[str, dict[str, dict[str, float]]],
     timings: dict[str, float],
     args: argparse.Namespace,
 ) -> dict[str, Any]:
+    from sp_jax.eval import grounding  # noqa: PLC0415
+
     fig_dir = workdir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     variants = [n for n in scores if n != "baseline"]
     metrics = {n: s.metrics for n, s in scores.items()}
     heads = {n: headline(metrics[n], metrics["baseline"]) for n in variants}
-    curves = {k: v for n in variants for k, v in loss_curves(workdir / n).items()}
-    plot_lines(curves, fig_dir / "loss.png", "training loss (log scale); stage 2 continues after stage 1")
+    plots = plot_curves(variants, workdir, fig_dir)
     load = os.getloadavg()
     wins = {n: sum(h["better"] for h in hs.values()) for n, hs in heads.items()}
     verdict = "; ".join(f"{n}: {k} of {len(HEADLINE)} headline metrics beat the baseline" for n, k in wins.items())
@@ -386,10 +473,16 @@ def write_report(
         "Teacher-forced cross-entropy of the bench's reference answers (the training loss), with each query's own "
         "image and depth vs those of a query on another scene. A model that reads the image does better with its own; "
         "one that learned only the answer format and the data set's priors does equally well with either (gap ≈ 0).\n",
-        *[f"- {n}: {grounding_summary(r)}" for n, r in dependence.items()],
+        *[f"- {n}: {grounding.summary(r)}" for n, r in dependence.items()],
         "",
-        "## Loss curves\n",
-        "![loss](figures/loss.png)\n",
+        "Why (not): a ridge probe of each merged image token's column and row in the image (and, for depth, its "
+        "depth value) from the tower's merged features, held-out R² (1 = linearly decodable), at the random init "
+        "and after training:\n",
+        *[f"- {n}: init {_probe_text(r['init'])}; trained {_probe_text(r['trained'])}" for n, r in probes.items()],
+        "",
+        "## Learning curves\n",
+        f"Held-out: {args.curve_queries} bench queries spread over the bench, every {config.train.eval_every} steps.\n",
+        *[f"![{f}](figures/{f})\n" for f in plots],
     ]
     for n, s in scores.items():
         link = f" (full per-variant report: [{n}/eval/report.md]({n}/eval/report.md))" if n != "baseline" else ""
@@ -401,6 +494,7 @@ def write_report(
         "metrics": metrics,
         "headline": heads,
         "image_dependence": dependence,
+        "probe": probes,
         "timings_s": timings,
         "cpus": os.cpu_count(),
         "load_avg": load,
@@ -441,6 +535,7 @@ def main(argv: list[str]) -> int:
     workdir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     dependence: dict[str, dict[str, float]] = {}
+    probes: dict[str, dict[str, dict[str, float]]] = {}
     start = t = time.perf_counter()
     data_dir = build_data(args, config.data.image_size, workdir / "data")
     bench = workdir / "data" / "bench.jsonl"
@@ -449,13 +544,14 @@ def main(argv: list[str]) -> int:
     for name, c in configs.items():
         c.data.path = str(data_dir)
         try:
-            params, step = train_variant(c, workdir / name)
+            params, step = train_variant(c, workdir / name, curve_queries(queries, args.curve_queries))
         except Preempted as e:
             print(f"sp-jax demo: {e}", file=sys.stderr)
             return 143  # 128 + SIGTERM, as if the signal had ended the process
         timings[f"{name} train"], t = time.perf_counter() - t, time.perf_counter()
         evaluate_variant(c, params, step, workdir / name, bench, args)
         dependence[name] = image_dependence_of(c, params, step, workdir / name, queries)
+        probes[name] = probe_of(c, params, step, workdir / name, queries)
         timings[f"{name} eval"], t = time.perf_counter() - t, time.perf_counter()
     base_dir = workdir / "baseline"
     base_dir.mkdir(exist_ok=True)
@@ -464,11 +560,13 @@ def main(argv: list[str]) -> int:
     scores["baseline"] = score_dir(queries, base_dir / "predictions.jsonl")
     report_lib.write_report(scores["baseline"], base_dir)
     timings["total"] = time.perf_counter() - start
-    out = write_report(workdir, config, scores, dependence, timings, args)
+    out = write_report(workdir, config, scores, dependence, probes, timings, args)
     print(f"report: {workdir / 'report.md'}")
     for n, hs in out["headline"].items():
         for label, h in hs.items():
             print(f"{n:>9} {label:<28} {_f(h['model'])} vs baseline {_f(h['baseline'])}  better: {h['better']}")
+    from sp_jax.eval import grounding  # noqa: PLC0415
+
     for n, r in dependence.items():
-        print(f"{n:>9} image dependence: {grounding_summary(r)}")
+        print(f"{n:>9} image dependence: {grounding.summary(r)}")
     return 0

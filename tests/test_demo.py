@@ -23,6 +23,7 @@ TINY = [
     "--scenes", "5", "--bench-scenes", "2", "--examples", "1",
     "--config.stage1.num_steps=2", "--config.stage2.num_steps=2", "--config.train.batch_size=2",
     "--config.data.image_size=64", "--config.data.seq_len=192", "--config.data.max_answer_tokens=64",
+    "--config.train.eval_every=2", "--curve-queries=4",
 ]  # fmt: skip
 
 
@@ -48,11 +49,12 @@ def test_demo_end_to_end_and_resume(tmp_path):
     first = _run_demo(tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
     report = (tmp_path / "report.md").read_text()
-    sections = ("## Headline", "## Does the model use the image?", "## Loss curves", "## Metrics: depth")
+    sections = ("## Headline", "## Does the model use the image?", "## Learning curves", "## Metrics: depth")
     for section in (*sections, "## Metrics: baseline", "## Predictions"):
         assert section in report
-    with Image.open(tmp_path / "figures" / "loss.png") as img:
-        assert img.size == (720, 400)
+    for plot in ("loss", "accuracy", "dependence", "norms"):
+        with Image.open(tmp_path / "figures" / f"{plot}.png") as img:
+            assert img.size[0] >= 800, plot
     drawn = re.findall(r"!\[depth\]\((figures/[^)]+)\)", report)
     assert drawn and all((tmp_path / f).is_file() for f in drawn)
 
@@ -74,7 +76,18 @@ def test_demo_end_to_end_and_resume(tmp_path):
     n_queries = len(bench_lib.load_bench(tmp_path / "data" / "bench.jsonl"))
     assert len((tmp_path / "depth" / "eval" / "predictions.jsonl").read_text().splitlines()) == n_queries
     logged = {s: (tmp_path / "depth" / s / "metrics.jsonl").read_text() for s in ("stage1", "stage2")}
-    assert all(len(text.splitlines()) == 2 for text in logged.values())
+    # per stage: steps 1 and 2, then the held-out curves of step 2 (the hook's own line)
+    assert all(len(text.splitlines()) == 3 for text in logged.values())
+    last = [json.loads(line) for line in logged["stage2"].splitlines()]
+    assert {"grad_norm/rgb_tower", "grad_norm/depth_merger", "update_norm/embedding"} <= set(last[1])
+    assert last[0]["grad_norm/depth_tower"] > 0 and last[0]["update_norm/lm_layers"] > 0
+    curve = last[2]
+    assert curve["heldout/gap"] == pytest.approx(curve["heldout/other_ce"] - curve["heldout/own_ce"])
+    assert {"features/rgb_rms", "features/depth_rms", "features/text_rms"} <= set(curve)
+    stage1 = json.loads(logged["stage1"].splitlines()[0])
+    assert stage1["grad_norm/depth_tower"] > 0 and stage1["update_norm/rgb_tower"] == 0  # stage 1: depth tower only
+    probe = out["probe"]["depth"]
+    assert set(probe["init"]) == {"rgb_col", "rgb_row", "depth_col", "depth_row", "depth_value"}
 
     # Same workdir again: data, both stages and the evaluation are reused, nothing retrains.
     second = _run_demo(tmp_path)

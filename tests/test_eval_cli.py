@@ -111,10 +111,11 @@ def test_draw_query_marks_points(bench_file, tmp_path):
     result = metrics.score_query(q, "[(400, 300, 800), (900, 900, 800)]", metrics.PAPER_RULES)
     report.draw_query(result, tmp_path / "fig.png")
     image = np.asarray(Image.open(tmp_path / "fig.png"))
-    x, y = points.from_uv(900, 900, 80, 60)
-    r = int(max(3.0, 0.012 * 80))
-    assert tuple(image[int(y) - r, int(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
-    assert image.shape == (60, 80, 3)
+    scale = report.MIN_FIGURE_SIDE / 80  # upscaled to 384 px on the longer side, the caption below
+    x, y = ((c + 0.5) * scale - 0.5 for c in points.from_uv(900, 900, 80, 60))
+    r = max(5.0, 0.015 * 384)
+    assert tuple(image[round(y - r), round(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
+    assert image.shape[1] == 384 and image.shape[0] > 288  # 60 px * 4.8 + the instruction
 
 
 @pytest.mark.slow

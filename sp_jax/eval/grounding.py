@@ -1,18 +1,37 @@
-"""Does a model use its images? The answer cross-entropy of bench queries with their own image vs another scene's.
+"""Does a model use its images? Answer cross-entropy with own vs another scene's image; feature scales; location probes.
 
 A pointing model that reads the image predicts a query's reference answer better from that query's own image than
 from an unrelated one; a model that only learned the answer format and the data set's priors does equally well with
 either. `image_dependence` measures the gap in nats per answer token: the training loss (`sp_jax.train.loss`, the same
 chunked cross-entropy), teacher-forced on the bench's reference answers, once with each query's image (and depth) and
-once with those of a query from a different image.
+once with those of a query from a different image. `HeldOut` builds those batches once and evaluates any parameters
+(the demo's learning curves every N steps).
+
+Two diagnostics say *why* a model does not read its image:
+- `feature_rms`: the scale of the image / depth features where they enter the LM vs the text embeddings around them.
+- `location_probe`: whether each merged image token's place in the image (and, for depth, its depth) is linearly
+  decodable from the tower's merged features, by ridge regression fitted on half the images, R² on the other half.
+  The LM's rotary positions rotate queries and keys only, so an answer can copy a location from the image only if
+  the features themselves carry it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 from typing import Any
 
+import jax
+import numpy as np
+
 from sp_jax.eval.bench import Query
+from sp_jax.eval.run import model_input
+from sp_jax.input_pipeline import processor as processor_lib
+from sp_jax.models import model as model_lib
+from sp_jax.train.step import loss_sums
+from sp_jax.train.trainer import build_model
+
+Batch = dict[str, Any]
 
 
 def other_image_index(queries: Sequence[Query]) -> list[int]:
@@ -28,6 +47,73 @@ def other_image_index(queries: Sequence[Query]) -> list[int]:
     return out
 
 
+def paired_batches(
+    model_config: Any, queries: Sequence[Query], processor_config: Any, batch_size: int = 8
+) -> list[tuple[Batch, Batch]]:
+    """(own, other) batches of `batch_size` queries: each query's reference answer with its own image (and depth),
+    then with the image of `other_image_index`. Every image must have the processor's fixed size, so both batches
+    of a pair have identical token sequences."""
+    if processor_config.image_size is None:
+        raise ValueError("processor_config.image_size: image dependence needs one fixed image size")
+    processor = processor_lib.Processor(model_config, processor_config)
+    h, w = processor_config.image_size
+    patches = (h // model_config.vision.patch_size) * (w // model_config.vision.patch_size)
+    depth_on = model_config.depth.enabled
+    inputs = [model_input(q) for q in queries]
+
+    def example(i: int, image_of: int) -> dict[str, Any]:
+        q, img = queries[i], inputs[image_of]
+        if q.answer is None:
+            raise ValueError(f"bench query {q.id!r}: no reference answer to score the image dependence with")
+        return processor(img.rgb, img.depth_mm if depth_on else None, q.question, q.answer, img.intrinsics)
+
+    def collate(examples: list[dict[str, Any]]) -> Batch:
+        return processor_lib.collate(
+            examples, model_config.vision, processor_config.max_length, len(examples) * patches, "right",
+            pad_token_id=processor.pad_id,
+        )  # fmt: skip
+
+    others = other_image_index(queries)
+    pairs = []
+    for start in range(0, len(queries), batch_size):
+        idx = range(start, min(start + batch_size, len(queries)))
+        pairs.append((collate([example(i, i) for i in idx]), collate([example(i, others[i]) for i in idx])))
+    return pairs
+
+
+@functools.cache
+def _loss_sums_fn(model_config: Any, logits_chunk: int) -> Callable[[Any, Batch], tuple[jax.Array, dict]]:
+    fns = build_model(model_config).fns
+    return jax.jit(lambda p, b: loss_sums(fns, p, b, groups=1, chunk=logits_chunk))
+
+
+class HeldOut:
+    """Teacher-forced answer loss of fixed (own, other) batch pairs for any parameters: one jitted program."""
+
+    def __init__(self, model_config: Any, pairs: Sequence[tuple[Batch, Batch]], logits_chunk: int = 64):
+        self.pairs = list(pairs)
+        self._sums = _loss_sums_fn(model_config, logits_chunk)
+
+    def __call__(self, params: Any) -> dict[str, float]:
+        """own_ce / other_ce (nats per answer token), gap = other - own, token_accuracy (own images), tokens."""
+        totals = {"own": 0.0, "other": 0.0, "correct": 0.0, "tokens": 0.0}
+        for own, other in self.pairs:
+            ce, aux = self._sums(params, own)
+            totals["own"] += float(ce)
+            totals["correct"] += float(aux["correct"])
+            totals["tokens"] += float(aux["tokens"])
+            totals["other"] += float(self._sums(params, other)[0])
+        n = totals["tokens"]
+        own, other = totals["own"] / n, totals["other"] / n
+        return {
+            "own_ce": own,
+            "other_ce": other,
+            "gap": other - own,
+            "token_accuracy": totals["correct"] / n,
+            "tokens": n,
+        }
+
+
 def image_dependence(
     model_config: Any,
     params: Any,
@@ -36,49 +122,10 @@ def image_dependence(
     batch_size: int = 8,
     logits_chunk: int = 64,
 ) -> dict[str, float]:
-    """Mean answer-token cross-entropy (nats) with own vs other images, their gap (other - own) and the token count.
-
-    Every query's image must have the processor's fixed size, so both variants have identical token sequences.
-    """
-    import jax  # noqa: PLC0415  (the model stack is only needed here, not for scoring)
-
-    from sp_jax.eval.run import model_input  # noqa: PLC0415
-    from sp_jax.input_pipeline import processor as processor_lib  # noqa: PLC0415
-    from sp_jax.train.step import loss_sums  # noqa: PLC0415
-    from sp_jax.train.trainer import build_model  # noqa: PLC0415
-
-    if processor_config.image_size is None:
-        raise ValueError("processor_config.image_size: image dependence needs one fixed image size")
-    processor = processor_lib.Processor(model_config, processor_config)
-    fns = build_model(model_config).fns
-    sums = jax.jit(lambda p, b: loss_sums(fns, p, b, groups=1, chunk=logits_chunk))
-    h, w = processor_config.image_size
-    patches = (h // model_config.vision.patch_size) * (w // model_config.vision.patch_size)
-    depth_on = model_config.depth.enabled
-
-    def example(q: Query, image_of: Query) -> dict[str, Any]:
-        if q.answer is None:
-            raise ValueError(f"bench query {q.id!r}: no reference answer to score the image dependence with")
-        img = model_input(image_of)
-        return processor(img.rgb, img.depth_mm if depth_on else None, q.question, q.answer, img.intrinsics)
-
-    others = other_image_index(queries)
-    totals = {"own": 0.0, "other": 0.0}
-    tokens = 0.0
-    for start in range(0, len(queries), batch_size):
-        idx = range(start, min(start + batch_size, len(queries)))
-        for key, images in (("own", [queries[i] for i in idx]), ("other", [queries[others[i]] for i in idx])):
-            examples = [example(queries[i], im) for i, im in zip(idx, images, strict=True)]
-            batch = processor_lib.collate(
-                examples, model_config.vision, processor_config.max_length, len(examples) * patches, "right",
-                pad_token_id=processor.pad_id,
-            )  # fmt: skip
-            ce, aux = sums(params, batch)
-            totals[key] += float(ce)
-            if key == "own":
-                tokens += float(aux["tokens"])
-    own, other = totals["own"] / tokens, totals["other"] / tokens
-    return {"own_ce": own, "other_ce": other, "gap": other - own, "tokens": tokens, "queries": len(queries)}
+    """Mean answer-token cross-entropy (nats) with own vs other images, their gap (other - own), the own images'
+    token accuracy and the token and query counts."""
+    pairs = paired_batches(model_config, queries, processor_config, batch_size)
+    return HeldOut(model_config, pairs, logits_chunk)(params) | {"queries": len(queries)}
 
 
 def summary(result: dict[str, float]) -> str:
@@ -87,3 +134,82 @@ def summary(result: dict[str, float]) -> str:
         f"answer CE {result['own_ce']:.4f} nats/token with each query's own image, {result['other_ce']:.4f} with "
         f"another scene's: gap {result['gap']:+.5f} over {result['tokens']:.0f} tokens"
     )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Why (not): feature scales and linear probes.
+
+
+@functools.cache
+def _embed_fn(model_config: Any) -> Callable[[Any, Batch], jax.Array]:
+    module = model_lib.SpatialPointModel(model_config)
+    return jax.jit(lambda p, b: module.apply({"params": p}, b, method="embed")[0])
+
+
+@functools.cache
+def _merged_fn(model_config: Any, tower: str) -> Callable[[Any, Batch], jax.Array]:
+    module = model_lib.SpatialPointModel(model_config)
+    return jax.jit(lambda p, x: module.apply({"params": p}, x, method=lambda m, x: getattr(m, tower)(x)[0]))
+
+
+def feature_rms(model_config: Any, params: Any, batch: Batch) -> dict[str, float]:
+    """RMS of the LM's input rows [B, T, D]: image features (`rgb_rms`), depth features (`depth_rms`, with depth),
+    and the text token embeddings around them (`text_rms`), over the batch's real tokens."""
+    embeds = np.asarray(_embed_fn(model_config)(params, batch))
+    ids, real = np.asarray(batch["input_ids"]), np.asarray(batch["attention_mask"]) > 0
+    kinds = {"rgb_rms": ids == model_config.image_token_id}
+    if model_config.depth.enabled:
+        kinds["depth_rms"] = ids == model_config.depth.pad_token_id
+    kinds["text_rms"] = real & ~np.logical_or.reduce(list(kinds.values()))
+    return {k: float(np.sqrt(np.mean(np.square(embeds[m].astype(np.float64))))) for k, m in kinds.items() if m.any()}
+
+
+def merged_features(model_config: Any, params: Any, batch: Batch, key: str = "rgb") -> np.ndarray:
+    """The tower's merged tokens of `batch[key]`'s real images, [M, D] in image order (row-major per image)."""
+    tower = "depth_visual" if key == "depth" and model_config.depth.tower == "dual" else "visual"
+    merged = _merged_fn(model_config, tower)(params, batch[key])
+    real = np.asarray(batch[key]["segment_ids"])[:: model_config.vision.merge_unit] != 0
+    return np.asarray(merged, np.float64)[real]
+
+
+def ridge_r2(features: np.ndarray, targets: np.ndarray, groups: np.ndarray, alpha: float = 1e-2) -> np.ndarray:
+    """Held-out R² per target column of a ridge regression: fitted on the rows of even `groups` (images), scored on
+    odd ones, so a probe cannot memorise an image. features [N, D], targets [N, K] -> [K]."""
+    fit, test = groups % 2 == 0, groups % 2 == 1
+    mean, std = features[fit].mean(0), features[fit].std(0) + 1e-8
+    x = (features - mean) / std
+    x = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+    a = x[fit].T @ x[fit] + alpha * fit.sum() * np.eye(x.shape[1])
+    w = np.linalg.solve(a, x[fit].T @ targets[fit])
+    residual = ((x[test] @ w - targets[test]) ** 2).sum(0)
+    total = ((targets[test] - targets[test].mean(0)) ** 2).sum(0)
+    return 1.0 - residual / np.maximum(total, 1e-12)
+
+
+def location_probe(model_config: Any, params: Any, batches: Sequence[Batch]) -> dict[str, float]:
+    """Linear decodability (held-out R²) from each merged token's features of its column and row in the image
+    (`rgb_col`, `rgb_row`) and, with depth, from the depth tower's features of the same (`depth_col`, `depth_row`)
+    and of the token's mean depth-image value (`depth_value`: the mean of its normalised depth pixels)."""
+    unit = model_config.vision.merge_unit
+    m = model_config.vision.spatial_merge_size
+    out: dict[str, float] = {}
+    for key in ("rgb", "depth") if model_config.depth.enabled else ("rgb",):
+        feats, targets, groups = [], [], []
+        for b, batch in enumerate(batches):
+            feats.append(merged_features(model_config, params, batch, key))
+            segments = np.asarray(batch[key]["segment_ids"])
+            real = segments[::unit] != 0
+            block = np.asarray(batch[key]["positions"])[::unit][real] // m  # (row, col) of each merged token
+            value = np.asarray(batch[key]["pixel_values"]).reshape(len(segments) // unit, -1)[real].mean(1)
+            image = segments[::unit][real] + 1000 * b
+            span = np.stack(
+                [np.maximum.reduceat(block[:, i], np.unique(image, return_index=True)[1]) for i in (0, 1)], 1
+            )
+            span = np.maximum(span[np.unique(image, return_inverse=True)[1]], 1)
+            targets.append(np.stack([block[:, 1] / span[:, 1], block[:, 0] / span[:, 0], value], 1))
+            groups.append(image)
+        r2 = ridge_r2(np.concatenate(feats), np.concatenate(targets), np.concatenate(groups))
+        out |= {f"{key}_col": float(r2[0]), f"{key}_row": float(r2[1])}
+        if key == "depth":
+            out["depth_value"] = float(r2[2])
+    return out

@@ -8,12 +8,13 @@ crosses and the anchor centres as yellow squares); and error histograms (air |r 
 from __future__ import annotations
 
 import json
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image, ImageDraw, ImageFont
 
 from sp_jax import geometry, points
 from sp_jax.eval import bench as bench_lib
@@ -92,32 +93,52 @@ def _mark(
         draw.ellipse([x - r, y - r, x + r, y + r], outline=color, width=2)
 
 
+# Drawn queries are upscaled to at least this many pixels on the longer side so points and labels stay legible.
+MIN_FIGURE_SIDE = 384
+
+
 def draw_query(result: QueryResult, path: str | Path) -> None:
-    """The query's image with its target and predicted points (see module docstring for the colours)."""
+    """The query's image (upscaled to >= `MIN_FIGURE_SIDE` px) with its target and predicted points (see the module
+    docstring for the colours and markers) and the instruction as a caption below."""
     q = result.query
     image = Image.fromarray(bench_lib.load_image(q))
-    r = max(3.0, 0.012 * max(q.image_size))
     if q.kind == "touchable":
         overlay = np.asarray(image, dtype=np.float32)
         mask = bench_lib.load_mask(q)
         overlay[mask] = 0.55 * overlay[mask] + 0.45 * np.array(_BLUE, np.float32)
         image = Image.fromarray(overlay.astype(np.uint8))
+    scale = max(1.0, MIN_FIGURE_SIDE / max(q.image_size))
+    image = image.resize((round(image.width * scale), round(image.height * scale)), Image.Resampling.NEAREST)
+    r = max(5.0, 0.015 * max(image.size))
+
+    def at(uv: tuple[int, int]) -> tuple[float, float]:
+        x, y = _pixel_of(uv, q.image_size)
+        return (x + 0.5) * scale - 0.5, (y + 0.5) * scale - 0.5
+
     draw = ImageDraw.Draw(image)
     if q.kind == "air":
         centers = np.stack([q.objects[i].box.center for i in q.anchors])
         front = centers[:, 2] > 0
         for xy in geometry.project(centers[front], q.intrinsics):
-            _mark(draw, (float(xy[0]), float(xy[1])), _YELLOW, r, "square")
+            _mark(draw, ((float(xy[0]) + 0.5) * scale - 0.5, (float(xy[1]) + 0.5) * scale - 0.5), _YELLOW, r, "square")
         for u, v, _ in points.parse(q.answer or "").points:
-            _mark(draw, _pixel_of((u, v), q.image_size), _BLUE, r, "cross")
+            _mark(draw, at((u, v)), _BLUE, r, "cross")
     for p in result.points:
         u, v = p.uvz[0], p.uvz[1]
         if 0 <= u < points.UV_RANGE and 0 <= v < points.UV_RANGE:  # out-of-range predictions cannot be drawn
-            _mark(draw, _pixel_of((u, v), q.image_size), _GREEN if p.correct else _RED, r, "circle")
+            _mark(draw, at((u, v)), _GREEN if p.correct else _RED, r, "circle")
+    font = ImageFont.load_default(size=14)
     label = f"{q.id} [{q.subtype or q.category}] score {result.score:.2f}"
-    draw.rectangle(draw.textbbox((4, 4), label), fill=(0, 0, 0))  # readable on any image
-    draw.text((4, 4), label, fill=(255, 255, 255))
-    image.save(path)
+    draw.rectangle(draw.textbbox((4, 4), label, font=font), fill=(0, 0, 0))  # readable on any image
+    draw.text((4, 4), label, fill=(255, 255, 255), font=font)
+    caption = textwrap.wrap(q.question, width=max(20, image.width // 8))
+    line = font.size + 4
+    framed = Image.new("RGB", (image.width, image.height + line * len(caption) + 8), (255, 255, 255))
+    framed.paste(image, (0, 0))
+    text = ImageDraw.Draw(framed)
+    for i, part in enumerate(caption):
+        text.text((4, image.height + 4 + i * line), part, fill=(0, 0, 0), font=font)
+    framed.save(path)
 
 
 def histogram_png(values: Sequence[float], path: str | Path, title: str, bins: int = 20, size=(480, 300)) -> None:

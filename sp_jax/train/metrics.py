@@ -1,8 +1,10 @@
-"""Training FLOPs (qwen3vl_spec §7.4) for MFU, the device peak FLOP/s, the metrics writer (JSONL + TensorBoard)."""
+"""Training FLOPs (qwen3vl_spec §7.4) for MFU, the device peak FLOP/s, per-group gradient / update norms, the metrics
+writer (JSONL + TensorBoard)."""
 
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -12,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sp_jax.models.config import ModelConfig, VisionConfig
+from sp_jax.train.optim import path_str
 
 # Dense bf16 peak per chip (vendor data sheets); used when the config gives no `train.peak_flops`.
 PEAK_FLOPS: dict[str, float] = {
@@ -24,6 +27,30 @@ PEAK_FLOPS: dict[str, float] = {
     "TPU v5": 459e12,
     "TPU v6 lite": 918e12,
 }
+
+
+# Diagnostic parameter groups (first match wins): where the gradient goes and how far each step moves each part.
+NORM_GROUPS: tuple[tuple[str, str], ...] = (
+    ("rgb_tower", r"visual/(patch_embed|pos_embed|blocks)/.*"),
+    ("rgb_merger", r"visual/merger/.*"),
+    ("rgb_deepstack", r"visual/deepstack_mergers/.*"),
+    ("depth_tower", r"depth_visual/(patch_embed|pos_embed|blocks)/.*"),
+    ("depth_merger", r"depth_visual/merger/.*"),
+    ("depth_deepstack", r"depth_visual/deepstack_mergers/.*"),
+    ("embedding", r"language_model/embed_tokens/.*"),
+    ("lm_head", r"lm_head/.*"),
+    ("lm_layers", r"language_model/.*"),
+)
+
+
+def group_norms(prefix: str, tree: Any) -> dict[str, jax.Array]:
+    """`{prefix/group: L2 norm}` over the `NORM_GROUPS` a tree of parameter shape holds (traceable)."""
+    squares: dict[str, list[jax.Array]] = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        name = path_str(path)
+        group = next((g for g, regex in NORM_GROUPS if re.fullmatch(regex, name)), "other")
+        squares.setdefault(group, []).append(jnp.sum(jnp.square(leaf.astype(jnp.float32))))
+    return {f"{prefix}/{g}": jnp.sqrt(sum(parts)) for g, parts in squares.items()}
 
 
 def vision_forward_flops(v: VisionConfig, patches: int) -> float:

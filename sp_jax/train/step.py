@@ -23,6 +23,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from sp_jax.train import loss
+from sp_jax.train.metrics import group_norms
 from sp_jax.train.optim import Optimizer
 
 Batch = dict[str, Any]
@@ -146,6 +147,8 @@ def make_train_step(
         # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
         params = jax.tree.map(lambda p, u, t: p + u.astype(p.dtype) if t else p, state.params, updates, opt.trainable)
         metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
+        # Per part of the model (towers, mergers, DeepStack, LM, embedding): what the loss asks of it and what moves.
+        metrics.update(group_norms("grad_norm", grads) | group_norms("update_norm", updates))
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     replicated = NamedSharding(jax.tree.leaves(shardings)[0].mesh, PartitionSpec())
