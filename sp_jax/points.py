@@ -1,22 +1,28 @@
-"""The answer format `[(u, v, Z), ...]`: formatting, a total parser, and the pixel / camera conversions (DESIGN §3).
+"""The answer format `[(u, v, Z), ...]`: formatting, a total parser, and the pixel / camera conversions.
 
-`u, v` are integers in [0, 1000) relative to the image width / height (u = floor(1000·x/W), clipped to 0..999), `Z` is
-the depth in integer millimetres. The parser never raises: every string yields the valid points it contains plus a
-`(fragment, reason)` for each candidate it refused, so a scorer can count a bad answer as wrong and say why.
+`u, v` are integers in [0, 1000) relative to the image width / height, `Z` is the depth in integer millimetres. The
+pixel rules (docs/data_formats.md): a continuous image coordinate x quantises as u = floor(1000·x/W) (`to_uv`); an
+integer pixel (an annotation, a mask pixel) as u = ceil(1000·col/W) (`uv_of_pixel`); a lookup reads column
+floor(u·W/1000), row floor(v·H/1000) (`pixel_of_uv`), which gives back that integer pixel.
+
+The parser never raises: every string yields the valid points it contains plus a `(fragment, reason)` for each
+candidate it refused, so a scorer can count a bad answer as wrong and say why.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from sp_jax import geometry
 
 UV_RANGE = 1000  # u, v in [0, UV_RANGE)
-Z_MAX_MM = 65535  # depth is uint16 millimetres (DESIGN §4); a larger Z cannot come from any depth map
+Z_MAX_MM = 65535  # depth is uint16 millimetres; a larger Z cannot come from any depth map
 
 Point = tuple[int, int, int | None]  # (u, v, Z mm); Z is None when the answer gave a 2-tuple
 
@@ -129,7 +135,8 @@ def format_points(points: Iterable[Sequence[int | None]]) -> str:
 
 
 def to_uv(x: np.ndarray | float, y: np.ndarray | float, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel coordinates in [0, W] x [0, H] -> int `(u, v)`: floor(1000·x/W), floor(1000·y/H), clipped to 0..999.
+    """Continuous pixel coordinates in [0, W] x [0, H] -> int `(u, v)`: floor(1000·x/W), floor(1000·y/H), clipped to
+    0..999. For points that come from geometry (air targets); an integer pixel quantises with `uv_of_pixel`.
 
     The clip only matters on the far edge (x == W); coordinates outside the image raise instead of being clipped.
     The floor carries a 1e-6 guard (in u units, i.e. 1e-9·W pixels) so that x = u·W/1000 that went through floating
@@ -148,17 +155,39 @@ def to_uv(x: np.ndarray | float, y: np.ndarray | float, width: int, height: int)
     return u, v
 
 
-def uv_of_pixel(col: np.ndarray | int, row: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """The smallest `(u, v)` whose lookup (column floor(u·W/1000), row floor(v·H/1000)) reads pixel (col, row).
+def pixel_of_point(
+    x: np.ndarray | float, y: np.ndarray | float, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous pixel coordinates in [0, W] x [0, H] -> int `(col, row)` of the pixel they fall in: floor, with the
+    far edge (x == W, y == H) in the last pixel. An integer coordinate (an annotated pixel) is that very pixel."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    for name, c, size in (("x", x, width), ("y", y, height)):
+        bad = ~np.isfinite(c) | (c < 0) | (c > size)
+        if bad.any():
+            raise ValueError(f"{name} outside the image [0, {size}]: {c[bad].reshape(-1)[:5].tolist()}")
+    return np.minimum(np.floor(x), width - 1).astype(np.int64), np.minimum(np.floor(y), height - 1).astype(np.int64)
 
-    u = ceil(1000·col/W): exact for W, H <= 1000, where every pixel has such a u (to_uv's floor of a pixel's own
-    coordinate can land on the neighbour to the left). Use it to write ground-truth points that must hit a mask pixel.
+
+def uv_of_pixel(col: np.ndarray | int, row: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The quantisation of an integer pixel (col, row): u = ceil(1000·col/W), v = ceil(1000·row/H), at most 999.
+
+    It is the smallest `(u, v)` whose lookup (`pixel_of_uv`) reads pixel (col, row) back — exact for W, H <= 1000,
+    where every pixel has such a u. (A floor, as `to_uv` does for continuous coordinates, lands on the neighbour up
+    and to the left for most pixels.) For W > 1000 some columns have no u of their own; theirs reads a neighbour.
+    Synthetic targets and lifted external annotations both quantise with this one rule.
     """
     col, row = np.asarray(col, dtype=np.int64), np.asarray(row, dtype=np.int64)
     for name, c, size in (("col", col, width), ("row", row, height)):
         if np.any((c < 0) | (c >= size)):
             raise ValueError(f"{name} outside [0, {size}): {c[(c < 0) | (c >= size)].reshape(-1)[:5].tolist()}")
-    return -(-UV_RANGE * col // width), -(-UV_RANGE * row // height)
+    u = np.minimum(-(-UV_RANGE * col // width), UV_RANGE - 1)
+    return u, np.minimum(-(-UV_RANGE * row // height), UV_RANGE - 1)
+
+
+def pixel_of_uv(u: np.ndarray | int, v: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """`(row, col)` a mask or depth lookup reads for `(u, v)`: floor(v·H/1000), floor(u·W/1000), in exact integer
+    arithmetic (the project's rule; RoboAfford-Eval queries use its official rule, `eval.roboafford.official_pixel`)."""
+    return (np.asarray(v) * height) // UV_RANGE, (np.asarray(u) * width) // UV_RANGE
 
 
 def from_uv(u: np.ndarray | int, v: np.ndarray | int, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
@@ -196,3 +225,52 @@ def from_camera(xyz: np.ndarray, image_size: tuple[int, int], intrinsics: Sequen
     u, v = to_uv(xy[:, 0], xy[:, 1], *image_size)
     z = np.rint(xyz[:, 2] * 1000.0).astype(np.int64)
     return np.stack([u, v, z], axis=-1)
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """One answer. `points[i]` is `(u, v, Z mm)` (Z None for a 2-tuple); `xyz_m[i]` its camera-frame point in metres
+    (OpenCV axes; NaN where Z or the intrinsics are missing); `dropped` the `(fragment, reason)` pairs the parser
+    refused."""
+
+    text: str
+    points: list[Point]
+    xyz_m: np.ndarray  # [N, 3] float64
+    dropped: list[tuple[str, str]]
+    image_size: tuple[int, int]  # (W, H) of the input image
+
+    @classmethod
+    def of_answer(cls, text: str, image_size: tuple[int, int], intrinsics: Sequence[float] | None) -> Prediction:
+        """Parse `text` and back-project its points for an image of `image_size` (W, H) with `intrinsics`."""
+        parsed = parse(text)
+        xyz = np.full((len(parsed.points), 3), np.nan)
+        with_z = [i for i, p in enumerate(parsed.points) if p[2] is not None]
+        if with_z and intrinsics is not None:
+            xyz[with_z] = to_camera([parsed.points[i] for i in with_z], image_size, intrinsics)
+        return cls(text, parsed.points, xyz, parsed.dropped, tuple(image_size))
+
+    def pixels(self) -> np.ndarray:
+        """[N, 2] (x, y) pixel coordinates of the points in the input image."""
+        if not self.points:
+            return np.zeros((0, 2))
+        uv = np.asarray([p[:2] for p in self.points], np.float64)
+        return np.stack(from_uv(uv[:, 0], uv[:, 1], *self.image_size), axis=-1)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "text": self.text,
+            "points": [list(p) for p in self.points],
+            "xyz_m": [[None if math.isnan(c) else float(c) for c in row] for row in self.xyz_m],
+            "dropped": [{"fragment": f, "reason": r} for f, r in self.dropped],
+            "image_size": list(self.image_size),
+        }
+
+    def summary(self) -> str:
+        lines = [f"answer: {self.text!r}"]
+        if not self.points:
+            lines.append("no parsable point in the answer")
+        for i, (p, xyz) in enumerate(zip(self.points, self.xyz_m, strict=True)):
+            where = "no Z (2-tuple)" if p[2] is None else f"XYZ = ({xyz[0]:+.3f}, {xyz[1]:+.3f}, {xyz[2]:.3f}) m"
+            lines.append(f"point {i}: (u, v, Z) = {p}  ->  {where}")
+        lines += [f"dropped {f!r}: {r}" for f, r in self.dropped]
+        return "\n".join(lines)

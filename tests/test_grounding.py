@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -22,10 +21,10 @@ from sp_jax import points, sharding
 from sp_jax.configs.common import model_config_from
 from sp_jax.configs.mini import get_config as mini_config
 from sp_jax.input_pipeline import processor as processor_lib
-from sp_jax.models import model as model_lib
-from sp_jax.train import optim
+from sp_jax.models import batch as batch_lib
+from sp_jax.models.adapter import build_model
+from sp_jax.train import state as train_state
 from sp_jax.train import step as st
-from sp_jax.train.trainer import build_model
 
 SIZE, SQUARE = 96, (20, 33)  # frame side and square side range, pixels
 QUESTION = "Point to the red square."
@@ -103,9 +102,10 @@ def make_task(seed: int) -> Task:
 def collate(task: Task, examples: list[dict]) -> dict:
     patches = (SIZE // task.model_config.vision.patch_size) ** 2
     batch = processor_lib.collate(examples, task.model_config.vision, SEQ, len(examples) * patches)
-    batch["input_ids"] = np.where(batch["attention_mask"] > 0, batch["input_ids"], 0)
-    batch["targets"] = np.where(batch["loss_mask"] > 0, batch["targets"], 0)
-    return batch
+    return batch.replace(
+        input_ids=np.where(batch.attention_mask > 0, batch.input_ids, 0),
+        targets=np.where(batch.loss_mask > 0, batch.targets, 0),
+    )
 
 
 def zero_image_features(params: dict) -> dict:
@@ -123,10 +123,8 @@ def train_and_score(seed: int, image_features: bool = True, steps: int = STEPS) 
     task = make_task(seed)
     cfg = task.model_config
     model = build_model(cfg)
-    params = jax.jit(lambda r: sharding.unbox(model_lib.init_params(cfg, r)))(jax.random.key(seed))
     rules = [(".*", {"lr_mult": 1.0, "name": "all"})]
     if not image_features:
-        params = zero_image_features(params)
         rules = [
             ("visual/(merger|deepstack_mergers)/fc2/.*", None),
             ("(?!visual/(merger|deepstack_mergers)/fc2/).*", {"name": "all"}),
@@ -134,37 +132,36 @@ def train_and_score(seed: int, image_features: bool = True, steps: int = STEPS) 
     settings = dict(
         lr=LR, warmup_frac=0.05, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0
     )
-    opt = optim.make_optimizer(params, settings, rules, steps)
     mesh = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
-    state = st.init_state(jax.tree.map(jnp.asarray, params), opt)
-    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    state_sh = jax.tree.map(lambda _: replicated, state)
+    layout = train_state.state_layout(model.init, mesh, settings, rules, steps, seed)
+    params = train_state.random_params(layout, model.init, seed)
+    if not image_features:
+        params = jax.device_put(zero_image_features(params), layout.param_shardings)
+    state = train_state.fresh_state(layout, params)
     rng = np.random.default_rng(seed)
-    first = collate(task, task.train[:BATCH])
-    batch_sh = jax.tree.map(lambda _: replicated, jax.tree.map(lambda x: x[None], first))
-    step = st.make_train_step(model.fns, opt, state_sh, batch_sh, logits_chunk=16)
+    first = batch_lib.stack([collate(task, task.train[:BATCH])])
+    step = st.make_train_step(model, layout, sharding.batch_shardings(first, mesh, stacked=True), logits_chunk=16)
     for _ in range(steps):
         idx = rng.choice(TRAIN, BATCH, replace=False)
-        batch = collate(task, [task.train[i] for i in idx])
-        state, metrics = step(state, jax.tree.map(lambda x: x[None], batch))
+        state, metrics = step(state, batch_lib.stack([collate(task, [task.train[i] for i in idx])]))
     params = state.params
 
     heldout = collate(task, task.heldout)
     other = collate(task, [task.heldout[(i + HELDOUT // 2) % HELDOUT] for i in range(HELDOUT)])
-    other = {**heldout, "rgb": other["rgb"]}  # the same tokens (answers), another frame's image
-    logits = jax.jit(lambda p, b: model.fns.logits(model.fns.head(p), model.fns.hidden(p, b)))
+    other = heldout.replace(rgb=other.rgb)  # the same tokens (answers), another frame's image
+    logits = jax.jit(lambda p, b: model.logits(model.head(p), model.hidden(p, b)))
 
     def answer_ce(batch: dict) -> float:
         logp = jax.nn.log_softmax(np.asarray(logits(params, batch), np.float64), -1)
-        picked = np.take_along_axis(np.asarray(logp), batch["targets"][..., None], -1)[..., 0]
-        return float(-(picked * batch["loss_mask"]).sum() / batch["loss_mask"].sum())
+        picked = np.take_along_axis(np.asarray(logp), np.asarray(batch.targets)[..., None], -1)[..., 0]
+        return float(-(picked * batch.loss_mask).sum() / batch.loss_mask.sum())
 
     own_ce, other_ce = answer_ce(heldout), answer_ce(other)
     # Greedy answers, one token at a time at the answer positions (all prompts have the same length).
-    ids = np.array(heldout["input_ids"])
+    ids = np.array(heldout.input_ids)
     for k in range(task.answer_length):
         at = task.prompt_length - 1 + k
-        ids[:, at + 1] = np.asarray(logits(params, {**heldout, "input_ids": ids}))[:, at].argmax(-1)
+        ids[:, at + 1] = np.asarray(logits(params, heldout.replace(input_ids=ids)))[:, at].argmax(-1)
     inside = 0
     for row, (x0, y0, s) in zip(ids, task.heldout_boxes, strict=True):
         parsed = points.parse(task.to_text(row[task.prompt_length : task.prompt_length + task.answer_length]))

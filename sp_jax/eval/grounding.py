@@ -28,10 +28,9 @@ from sp_jax.eval.bench import Query
 from sp_jax.eval.run import model_input
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.models import model as model_lib
-from sp_jax.train.step import loss_sums
-from sp_jax.train.trainer import build_model
-
-Batch = dict[str, Any]
+from sp_jax.models.adapter import build_model
+from sp_jax.models.batch import Batch
+from sp_jax.train.loss import loss_sums
 
 
 def other_image_index(queries: Sequence[Query]) -> list[int]:
@@ -83,7 +82,7 @@ def paired_batches(
 
 @functools.cache
 def _loss_sums_fn(model_config: Any, logits_chunk: int) -> Callable[[Any, Batch], tuple[jax.Array, dict]]:
-    fns = build_model(model_config).fns
+    fns = build_model(model_config)
     return jax.jit(lambda p, b: loss_sums(fns, p, b, groups=1, chunk=logits_chunk))
 
 
@@ -156,7 +155,7 @@ def feature_rms(model_config: Any, params: Any, batch: Batch) -> dict[str, float
     """RMS of the LM's input rows [B, T, D]: image features (`rgb_rms`), depth features (`depth_rms`, with depth),
     and the text token embeddings around them (`text_rms`), over the batch's real tokens."""
     embeds = np.asarray(_embed_fn(model_config)(params, batch))
-    ids, real = np.asarray(batch["input_ids"]), np.asarray(batch["attention_mask"]) > 0
+    ids, real = np.asarray(batch.input_ids), np.asarray(batch.attention_mask) > 0
     kinds = {"rgb_rms": ids == model_config.image_token_id}
     if model_config.depth.enabled:
         kinds["depth_rms"] = ids == model_config.depth.pad_token_id
@@ -165,10 +164,11 @@ def feature_rms(model_config: Any, params: Any, batch: Batch) -> dict[str, float
 
 
 def merged_features(model_config: Any, params: Any, batch: Batch, key: str = "rgb") -> np.ndarray:
-    """The tower's merged tokens of `batch[key]`'s real images, [M, D] in image order (row-major per image)."""
+    """The tower's merged tokens of `batch.<key>`'s real images, [M, D] in image order (row-major per image)."""
     tower = "depth_visual" if key == "depth" and model_config.depth.tower == "dual" else "visual"
-    merged = _merged_fn(model_config, tower)(params, batch[key])
-    real = np.asarray(batch[key]["segment_ids"])[:: model_config.vision.merge_unit] != 0
+    images = getattr(batch, key)
+    merged = _merged_fn(model_config, tower)(params, images)
+    real = np.asarray(images["segment_ids"])[:: model_config.vision.merge_unit] != 0
     return np.asarray(merged, np.float64)[real]
 
 
@@ -197,10 +197,11 @@ def location_probe(model_config: Any, params: Any, batches: Sequence[Batch]) -> 
         feats, targets, groups = [], [], []
         for b, batch in enumerate(batches):
             feats.append(merged_features(model_config, params, batch, key))
-            segments = np.asarray(batch[key]["segment_ids"])
+            images = getattr(batch, key)
+            segments = np.asarray(images["segment_ids"])
             real = segments[::unit] != 0
-            block = np.asarray(batch[key]["positions"])[::unit][real] // m  # (row, col) of each merged token
-            value = np.asarray(batch[key]["pixel_values"]).reshape(len(segments) // unit, -1)[real].mean(1)
+            block = np.asarray(images["positions"])[::unit][real] // m  # (row, col) of each merged token
+            value = np.asarray(images["pixel_values"]).reshape(len(segments) // unit, -1)[real].mean(1)
             image = segments[::unit][real] + 1000 * b
             span = np.stack(
                 [np.maximum.reduceat(block[:, i], np.unique(image, return_index=True)[1]) for i in (0, 1)], 1
