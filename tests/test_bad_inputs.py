@@ -416,3 +416,25 @@ def test_exported_folders_follow_the_umask(ws, tmp_path, capsys):
         for p in [folder, *folder.rglob("*")]:
             want = 0o755 if p.is_dir() else 0o644
             assert stat.S_IMODE(p.stat().st_mode) == want, (p, oct(p.stat().st_mode))
+
+
+def test_damaged_training_checkpoint_is_named(tmp_path):
+    """A truncated training checkpoint (resume, or stage 2's init_from) is a UserError naming the step folder."""
+    import grain
+
+    from sp_jax.train import checkpoint as train_checkpoint
+
+    state = {"params": {"w": np.arange(6, dtype=np.float32)}}
+    data_iter = iter(grain.MapDataset.range(4).to_iter_dataset())
+    ckpt = train_checkpoint.Checkpointer(tmp_path / "checkpoints", async_save=False)
+    ckpt.save(1, state, data_iter, {"train": {"stage": 1}})
+    ckpt.wait()
+    ckpt.close()
+    _corrupt(tmp_path / "checkpoints" / "1" / "state", "**/*", "truncate")
+    abstract = {"params": {"w": jax.ShapeDtypeStruct((6,), np.float32)}}
+    with pytest.raises(UserError, match=r"checkpoints/1: unreadable checkpoint"):
+        train_checkpoint.restore_params(tmp_path / "checkpoints", abstract["params"])
+    ckpt = train_checkpoint.Checkpointer(tmp_path / "checkpoints", async_save=False)
+    with pytest.raises(UserError, match=r"checkpoints/1: unreadable checkpoint"):
+        ckpt.restore(abstract, data_iter)
+    ckpt.close()

@@ -19,9 +19,16 @@ PACKAGES["configs"] = "sp_jax.configs"
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     (
         "leaves",
-        ("sp_jax.errors", "sp_jax.files", "sp_jax.geometry", "sp_jax.points", "sp_jax.depth", "sp_jax.tokenizer"),
+        (
+            "sp_jax.errors",
+            "sp_jax.files",
+            "sp_jax.geometry",
+            "sp_jax.points",
+            "sp_jax.depth",
+            "sp_jax.tokenizer",
+            "sp_jax.eval.bench",
+        ),
     ),
-    ("bench files", ("sp_jax.eval.bench",)),
     ("models", ("sp_jax.models", "sp_jax.configs")),
     (
         "pipeline",

@@ -9,6 +9,8 @@ that names the parameters.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +18,7 @@ import grain
 import jax
 import orbax.checkpoint as ocp
 
+from sp_jax.errors import UserError
 from sp_jax.train.optim import path_str
 from sp_jax.train.state import TrainState
 
@@ -35,7 +38,20 @@ def check_param_shapes(saved: Any, expected: Any, where: str) -> None:
     ]
     if problems:
         shown = "; ".join(problems[:20]) + (f"; ... ({len(problems)} in all)" if len(problems) > 20 else "")
-        raise ValueError(f"{where}: checkpoint parameters do not match the config: {shown}")
+        raise UserError(f"{where}: checkpoint parameters do not match the config: {shown}")
+
+
+@contextlib.contextmanager
+def _readable(where: str) -> Iterator[None]:
+    """A damaged checkpoint (truncated or corrupted files) is a UserError naming it, not orbax's raw error."""
+    try:
+        yield
+    except Exception as e:  # orbax / tensorstore / asyncio raise many unrelated types for a damaged checkpoint
+        first = (str(e).strip().splitlines() or [""])[0][:300]
+        raise UserError(
+            f"{where}: unreadable checkpoint ({type(e).__name__}: {first}); remove that step's folder to resume from "
+            "an earlier one"
+        ) from e
 
 
 class Checkpointer:
@@ -66,20 +82,23 @@ class Checkpointer:
         self._manager.save(step, args=ocp.args.Composite(**args), force=True)
 
     def saved_config(self, step: int) -> dict[str, Any]:
-        return self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
+        with _readable(f"{self.directory}/{step}"):
+            return self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
 
     def restore(self, abstract_state: TrainState, data_iter: Any, step: int | None = None) -> TrainState:
         """Restore `state` onto `abstract_state`'s shardings and set `data_iter` to where the run was."""
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"{self.directory}: no checkpoint to restore")
-        saved = self._manager.item_metadata(step)["state"]
-        check_param_shapes(saved.tree["params"], abstract_state.params, f"{self.directory}/{step}")
+        with _readable(f"{self.directory}/{step}"):
+            saved = self._manager.item_metadata(step)["state"].tree["params"]
+        check_param_shapes(saved, abstract_state.params, f"{self.directory}/{step}")
         args = {
             "state": ocp.args.StandardRestore(abstract_state),
             "data": grain.checkpoint.CheckpointRestore(data_iter),
         }
-        return self._manager.restore(step, args=ocp.args.Composite(**args)).state
+        with _readable(f"{self.directory}/{step}"):
+            return self._manager.restore(step, args=ocp.args.Composite(**args)).state
 
     def wait(self) -> None:
         self._manager.wait_until_finished()
@@ -99,12 +118,14 @@ def restore_params(directory: str | Path, abstract_params: Any, step: int | None
     step = manager.latest_step() if step is None else step
     if step is None:
         raise FileNotFoundError(f"{directory}: no checkpoint to take parameters from")
-    saved = manager.item_metadata(step)["state"]
-    check_param_shapes(saved.tree["params"], abstract_params, f"{directory}/{step}")
+    with _readable(f"{directory}/{step}"):
+        saved = manager.item_metadata(step)["state"].tree["params"]
+    check_param_shapes(saved, abstract_params, f"{directory}/{step}")
     item = {"params": abstract_params}
     restore = ocp.args.PyTreeRestore(
         item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True
     )
-    params = manager.restore(step, args=ocp.args.Composite(state=restore))["state"]["params"]
+    with _readable(f"{directory}/{step}"):
+        params = manager.restore(step, args=ocp.args.Composite(state=restore))["state"]["params"]
     manager.close()
     return params
