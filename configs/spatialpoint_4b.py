@@ -20,7 +20,8 @@ from sp_jax.configs import common
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = common.base_config()  # model fields left unset: ModelConfig() is Qwen3-VL-4B-Instruct
     c.model.runtime.update(scan_layers=True, remat_policy="full", dtype="bfloat16", param_dtype="float32")
-    c.data.update(seq_len=1024, max_answer_tokens=96, image_size=448, num_workers=8)
+    # Answers are one token per digit: 10 points of (999, 999, 65535) take 171 supervised tokens; 192 holds 11.
+    c.data.update(seq_len=1024, max_answer_tokens=192, image_size=448, num_workers=8)
     c.mesh.update(data=1, fsdp=8, tensor=1)
     c.optim.update(lr=1e-5, warmup_frac=0.03, weight_decay=0.0, clip_norm=1.0)
     # The paper gives 1 epoch for training and does not state stage 1's length; it is one epoch here too.

@@ -89,6 +89,32 @@ def make_dataset(
     return ds.batch(batch_size, drop_remainder=True, batch_fn=collate)
 
 
+def processor_config(data_config: ml_collections.ConfigDict) -> processor_lib.ProcessorConfig:
+    """The preprocessing `config.data` trains with; the exported model folder records it, inference reads it back."""
+    size = data_config.image_size
+    size = (size, size) if isinstance(size, int) else tuple(size)
+    return processor_lib.ProcessorConfig(image_size=size, max_length=data_config.seq_len)
+
+
+def check_answer_budget(
+    answers: Sequence[tuple[str, str]], processor: processor_lib.Processor, max_answer_tokens: int
+) -> int:
+    """The longest supervised answer (tokens incl. `<|im_end|>`) of `answers` [(id, text)]; raises ValueError naming
+    the longest record when it exceeds `max_answer_tokens` (a sample that long would stop training mid-run)."""
+    counts = processor.supervised_tokens([a for _, a in answers])
+    if not counts:
+        return 0
+    longest = int(max(range(len(counts)), key=counts.__getitem__))
+    if counts[longest] > max_answer_tokens:
+        n_over = sum(c > max_answer_tokens for c in counts)
+        raise ValueError(
+            f"record {answers[longest][0]!r}: its answer is {counts[longest]} tokens (with <|im_end|>), over "
+            f"config.data.max_answer_tokens = {max_answer_tokens} ({n_over} of {len(counts)} records are); set "
+            f"config.data.max_answer_tokens >= {counts[longest]}"
+        )
+    return counts[longest]
+
+
 def make_iterator(
     data_config: ml_collections.ConfigDict,
     model_config: ModelConfig,
@@ -104,14 +130,12 @@ def make_iterator(
     data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W)), `num_workers`,
       `shuffle_seed` (used unless `seed` is given).
     batch_size: per process. Shards default to `grain.sharding.ShardByJaxProcess()`.
-    The iterator yields batch dicts (docs/architecture.md) and has `get_state()` / `set_state(state)`.
+    The iterator yields batch dicts (docs/architecture.md) and has `get_state()` / `set_state(state)`. Before any
+    batch, every answer of the split is checked against `max_answer_tokens` (`check_answer_budget`).
     """
-    size = data_config.image_size
-    size = (size, size) if isinstance(size, int) else tuple(size)
-    processor = processor_lib.Processor(
-        model_config, processor_lib.ProcessorConfig(image_size=size, max_length=data_config.seq_len), tokenizer
-    )
+    processor = processor_lib.Processor(model_config, processor_config(data_config), tokenizer)
     source = tfds_builder.RecordSource(data_config.path, data_config.split)
+    check_answer_budget(source.answers(), processor, data_config.max_answer_tokens)
     if shard_index is None or shard_count is None:
         shard = grain.sharding.ShardByJaxProcess()
         shard_index, shard_count = shard.shard_index, shard.shard_count

@@ -5,13 +5,18 @@ shapes and packs them into the batch dict of docs/architecture.md. The grain pip
 
 RGB follows HF's `Qwen2VLImageProcessorPil` with the Qwen3-VL-4B preprocessor config exactly: smart-resize (or a
 fixed target size) with PIL bicubic on uint8, `x·(1/255)` in float64 → float32, `(x − mean)/std` in float32, then
-merge-block-major patches with the still image duplicated over the temporal patch axis (qwen3vl_spec §1.1, §5).
-Depth is resized with nearest neighbour to the RGB target size, encoded to 3 channels (DESIGN §4) and then goes
-through the same normalisation and patchify.
+merge-block-major patches with the still image duplicated over the temporal patch axis (docs/architecture.md).
+Depth is resized with nearest neighbour to the RGB target size, encoded to 3 channels (docs/spatialpoint.md) and then
+goes through the same normalisation and patchify.
 
-Tokens (DESIGN §3): the user turn of the Qwen3-VL chat template holds `<|vision_start|><|image_pad|>×N<|vision_end|>`,
-then `<dpt_start><dpt_pad>×N<dpt_end>` (or the vision start/end tokens with `depth.markers="vision"`), then the
-instruction. The answer is the assistant turn; the loss covers the answer tokens and their `<|im_end|>`.
+The resize a model was trained with travels in its folder's `preprocessor_config.json`
+(`ProcessorConfig.to_hf_preprocessor_config`), and every inference path reads it back with
+`processor_config_from_folder`, so train and inference agree (docs/data_formats.md).
+
+Tokens (docs/spatialpoint.md): the user turn of the Qwen3-VL chat template holds
+`<|vision_start|><|image_pad|>×N<|vision_end|>`, then `<dpt_start><dpt_pad>×N<dpt_end>` (or the vision start/end
+tokens with `depth.markers="vision"`), then the instruction. The answer is the assistant turn; the loss covers the
+answer tokens and their `<|im_end|>`.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import dataclasses
 import json
 import math
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -57,9 +63,11 @@ class ProcessorConfig:
 
     @classmethod
     def from_hf(cls, preprocessor_config: dict[str, Any], **overrides: Any) -> ProcessorConfig:
-        """From an HF `preprocessor_config.json` dict (its size/mean/std), plus sp-jax-only fields."""
+        """From an HF `preprocessor_config.json` dict (its size/mean/std and sp-jax's `fixed_size`), plus overrides."""
         size = preprocessor_config.get("size", {})
+        fixed = preprocessor_config.get("fixed_size")
         fields = dict(
+            image_size=None if fixed is None else _fixed_size(fixed),
             min_pixels=size.get("shortest_edge", preprocessor_config.get("min_pixels", cls.min_pixels)),
             max_pixels=size.get("longest_edge", preprocessor_config.get("max_pixels", cls.max_pixels)),
             image_mean=tuple(preprocessor_config.get("image_mean", cls.image_mean)),
@@ -68,7 +76,12 @@ class ProcessorConfig:
         return cls(**{**fields, **overrides})
 
     def to_hf_preprocessor_config(self, vision: VisionConfig) -> dict[str, Any]:
-        """The HF `preprocessor_config.json` that reproduces this preprocessing (a fixed size pins both bounds)."""
+        """The HF `preprocessor_config.json` that records this preprocessing.
+
+        Smart-resize: Qwen's `size.shortest_edge` / `size.longest_edge` (= min_pixels / max_pixels). A fixed size:
+        `"fixed_size": [H, W]`, which sp-jax honours and HF ignores (unknown keys are kept as attributes and unused);
+        both pixel bounds are pinned to H·W so that HF's smart-resize keeps the same area.
+        """
         d = json.loads(tokenizer_lib.asset_path("preprocessor_config.json").read_text())
         lo, hi = (
             (self.image_size[0] * self.image_size[1],) * 2 if self.image_size else (self.min_pixels, self.max_pixels)
@@ -81,7 +94,28 @@ class ProcessorConfig:
             image_mean=list(self.image_mean),
             image_std=list(self.image_std),
         )
+        if self.image_size is not None:
+            d["fixed_size"] = list(self.image_size)
         return d
+
+
+def _fixed_size(value: Any) -> tuple[int, int]:
+    if not (isinstance(value, list | tuple) and len(value) == 2 and all(type(v) is int and v > 0 for v in value)):
+        raise ValueError(f"preprocessor_config.json: fixed_size must be [H, W] positive integers, got {value!r}")
+    return value[0], value[1]
+
+
+def processor_config_from_folder(folder: str | Path, **overrides: Any) -> ProcessorConfig:
+    """The preprocessing a model folder was trained with: its `preprocessor_config.json` (`fixed_size`, or Qwen's
+    min/max pixels for smart-resize), else the Qwen3-VL-4B defaults. Every inference path builds its config here."""
+    path = Path(folder) / "preprocessor_config.json"
+    if not path.is_file():
+        return ProcessorConfig(**overrides)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    return ProcessorConfig.from_hf(data, **overrides)
 
 
 def smart_resize(height: int, width: int, factor: int, min_pixels: int, max_pixels: int) -> tuple[int, int]:
@@ -210,6 +244,10 @@ class Processor:
         content.append({"type": "text", "text": instruction})
         messages = [{"role": "user", "content": content}]
         return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+
+    def supervised_tokens(self, answers: Sequence[str]) -> list[int]:
+        """Per answer, the tokens its example supervises: the answer's tokens and its `<|im_end|>`."""
+        return [len(ids) + 1 for ids in self.tokenizer(list(answers)).input_ids] if answers else []
 
     def _expand(self, ids: list[int], token_id: int, count: int) -> list[int]:
         """Replace the single placeholder `token_id` in `ids` by `count` copies (as HF's processor does in text)."""

@@ -311,5 +311,16 @@ class RecordSource:
             raise RecordError(f"record at position {index} in {self.file_of(index)}: unreadable ({e})") from e
         return decode_record(raw, where=self.file_of(index))
 
+    def answers(self) -> list[tuple[str, str]]:
+        """`(id, answer)` of every record, without decoding any image (for checks over the whole split)."""
+        out = []
+        for index in range(len(self)):
+            try:
+                raw = self._source[index]
+            except Exception as e:  # as in __getitem__
+                raise RecordError(f"record at position {index} in {self.file_of(index)}: unreadable ({e})") from e
+            out.append((_text(raw.get("id", "<no id>")), _text(raw.get("answer", ""))))
+        return out
+
     def __repr__(self) -> str:
         return f"RecordSource({str(self.dataset_dir)!r}, split={self.split!r}, n={len(self)})"

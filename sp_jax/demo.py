@@ -154,10 +154,9 @@ def evaluate_variant(config: ml_collections.ConfigDict, params: Any, step: int, 
 
 def processor_config(config: ml_collections.ConfigDict) -> Any:
     """The bench images at the training size and length (the synthetic data is rendered at it: nothing is resized)."""
-    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
+    from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
 
-    size = config.data.image_size
-    return ProcessorConfig(image_size=(size, size), max_length=config.data.seq_len)
+    return pipeline.processor_config(config.data)
 
 
 def image_dependence_of(

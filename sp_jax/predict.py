@@ -31,7 +31,7 @@ from sp_jax import generate as generate_lib
 from sp_jax import hf
 from sp_jax import points as points_lib
 from sp_jax import tokenizer as tokenizer_lib
-from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
+from sp_jax.input_pipeline.processor import Processor, processor_config_from_folder
 
 DEFAULT_MAX_NEW_TOKENS = 128
 
@@ -186,13 +186,12 @@ def load_depth(path: str | Path) -> np.ndarray:
 
 
 def load_processor(folder: str | Path, config: Any) -> Processor:
-    """The processor of a model folder: its tokenizer and `preprocessor_config.json` when present, else defaults."""
+    """The processor of a model folder: its tokenizer and the preprocessing it was trained with
+    (`processor_config_from_folder`), else the Qwen3-VL defaults."""
     folder = Path(folder)
     has_tokenizer = (folder / "tokenizer.json").is_file() or (folder / "tokenizer_config.json").is_file()
     tokenizer = tokenizer_lib.load_tokenizer(folder if has_tokenizer else None)
-    pre = folder / "preprocessor_config.json"
-    processor_config = ProcessorConfig.from_hf(json.loads(pre.read_text())) if pre.is_file() else ProcessorConfig()
-    return Processor(config, processor_config, tokenizer)
+    return Processor(config, processor_config_from_folder(folder), tokenizer)
 
 
 def draw(rgb: np.ndarray, prediction: Prediction, path: str | Path) -> None:

@@ -168,3 +168,167 @@ def test_acc2d_does_not_depend_on_z(tmp_path):
     assert t["overall"] == 0.5 and t["by_category"] == {"OAP": 0.5}  # every query 1/2, whatever its Z
     assert t["n_points"] == 6 and t["n_z_out_of_range"] == 4
     assert t["mae_z_mm"] == {"in": 100.0, "out": 100.0, "all": 100.0}  # only t0's Z are scored
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# The 4B recipe: an answer budget from the data, and one image size for training and every inference path.
+
+
+def _long_sample(i: int, n_points: int) -> dict:
+    uvz = [[999, 999, 65535]] * n_points
+    return {
+        "id": f"s{i}",
+        "rgb": np.zeros((32, 32, 3), np.uint8),
+        "depth_mm": np.full((32, 32), 900, np.uint16),
+        "intrinsics": [30.0, 30.0, 16.0, 16.0],
+        "kind": "touchable",
+        "subtype": "object_pointing",
+        "question": f"question {i}",
+        "answer": pts.format_points(uvz),
+        "points": uvz,
+        "meta": {},
+    }
+
+
+def test_4b_config_has_room_for_ten_points():
+    from sp_jax import tokenizer as tk
+    from sp_jax.configs import spatialpoint_4b
+    from sp_jax.input_pipeline import processor as proc
+    from sp_jax.models.config import ModelConfig
+
+    processor = proc.Processor(ModelConfig(), proc.ProcessorConfig(), tk.load_tokenizer())
+    [ten] = processor.supervised_tokens([pts.format_points([(999, 999, 65535)] * 10)])
+    assert ten == 171  # one token per digit
+    assert spatialpoint_4b.get_config().data.max_answer_tokens >= ten
+
+
+def test_pipeline_start_names_the_record_whose_answer_is_too_long(tmp_path):
+    import ml_collections
+
+    from sp_jax.input_pipeline import pipeline, tfds_builder
+    from sp_jax.models.config import ModelConfig
+
+    samples = [_long_sample(0, 1), _long_sample(1, 8), _long_sample(2, 2)]  # 8 points: 137 tokens with <|im_end|>
+    path = tfds_builder.write_dataset(tmp_path, {"train": tfds_builder.samples_source(samples)})
+    data = ml_collections.ConfigDict(
+        dict(path=str(path), split="train", seq_len=512, max_answer_tokens=96, image_size=32, shuffle_seed=0)
+    )
+    data.num_workers = 0
+    config = ModelConfig().replace(depth={"input": "none"})
+    with pytest.raises(ValueError, match=r"record 's1'.* 137 tokens .*max_answer_tokens = 96"):
+        pipeline.make_iterator(data, config, batch_size=1)
+    data.max_answer_tokens = 137
+    it, n = pipeline.make_iterator(data, config, batch_size=1)
+    assert n == 3 and next(it)["input_ids"].shape == (1, 512)
+
+
+@pytest.fixture(scope="module")
+def exported_64(tmp_path_factory):
+    """The mini recipe trained at data.image_size=64, exported as `sp-jax train` does; plus a 640x480 bench."""
+    import jax
+    from flax import linen as nn
+
+    from sp_jax.configs import mini
+    from sp_jax.configs.common import model_config_from
+    from sp_jax.models.model import init_params
+    from sp_jax.train.cli import export_model
+
+    tmp = tmp_path_factory.mktemp("exported")
+    config = mini.get_config()
+    config.data.image_size = 64
+    model_config = model_config_from(config)
+    # Zeros of the right shapes: the decode loop is spied on below, so no value is ever computed (and no init compiled).
+    shapes = nn.unbox(jax.eval_shape(lambda: init_params(model_config, jax.random.key(0))))
+    params = jax.tree.map(lambda a: np.zeros(a.shape, a.dtype), shapes)
+    folder = export_model(config, params, tmp / "model")
+    Image.fromarray(np.zeros((480, 640, 3), np.uint8)).save(tmp / "rgb.png")
+    bench.save_mask(tmp / "mask.png", np.ones((480, 640), bool))
+    bench.save_depth(tmp / "depth.png", np.full((480, 640), 900, np.uint16))
+    record = {"id": "t", "kind": "touchable", "category": "OAP", "image": "rgb.png", "image_size": [640, 480]}
+    record |= {"mask": "mask.png", "depth_ref": "depth.png", "question": "Point to the cup."}
+    bench.write_bench(tmp / "bench.jsonl", [record])
+    return config, model_config, params, folder, tmp / "bench.jsonl"
+
+
+def _patch_grid_spy(monkeypatch) -> list:
+    """Replace the decode loop by a spy that records each batch's RGB patch grid (rows, cols) and emits one token."""
+    from sp_jax import generate
+
+    grids = []
+
+    def fake_generate_jit(params, batch, deltas, key, **kwargs):
+        rgb = batch["rgb"]
+        real = np.asarray(rgb["segment_ids"]) > 0
+        grids.append(tuple(int(x) + 1 for x in np.asarray(rgb["positions"])[real].max(axis=0)))
+        return np.zeros((deltas.shape[0], 1), np.int32), 1
+
+    monkeypatch.setattr(generate, "generate_jit", fake_generate_jit)
+    return grids
+
+
+def test_exported_folder_records_the_training_image_size(exported_64):
+    from sp_jax.input_pipeline import processor as proc
+
+    _, _, _, folder, _ = exported_64
+    pre = json.loads((folder / "preprocessor_config.json").read_text())
+    assert pre["fixed_size"] == [64, 64]
+    assert proc.processor_config_from_folder(folder).image_size == (64, 64)
+
+
+def test_predict_and_hf_api_use_the_folders_image_size(exported_64):
+    from sp_jax import hf, predict
+
+    _, model_config, _, folder, _ = exported_64
+    model = hf.from_pretrained(folder)
+    assert model.processor.target_size(480, 640) == (64, 64)  # `sp-jax predict` and hf.api's Model.predict
+    assert predict.load_processor(folder, model_config).target_size(480, 640) == (64, 64)
+
+
+def test_eval_run_feeds_the_training_image_size(exported_64, monkeypatch, tmp_path):
+    from sp_jax.eval import run
+    from sp_jax.generate import SamplingConfig
+
+    _, _, _, folder, bench_file = exported_64
+    grids = _patch_grid_spy(monkeypatch)
+    run.run(bench_file, run.model_generate_fn(folder, SamplingConfig(), 1), tmp_path / "eval")
+    assert grids == [(4, 4)]  # 64 px / 16 px patches, not the 30x40 grid of a smart-resized 640x480 frame
+
+
+def test_periodic_bench_eval_feeds_the_training_image_size(exported_64, monkeypatch, tmp_path):
+    import types
+
+    from sp_jax.train import trainer
+
+    config, model_config, params, _, bench_file = exported_64
+    config = config.copy_and_resolve_references()
+    config.train.eval_bench = str(bench_file)
+    grids = _patch_grid_spy(monkeypatch)
+    trainer.bench_hook(config, model_config, tmp_path)(1, types.SimpleNamespace(params=params))
+    assert grids == [(4, 4)]
+
+
+def test_depth_model_on_a_bench_without_depth_is_told_how_to_supply_it(exported_64, tmp_path, capsys):
+    """RoboAfford-Eval ships no depth: `eval run` of a depth model names the query and the two ways to add depth."""
+    from sp_jax import cli
+
+    _, _, _, folder, bench_file = exported_64
+    line = json.loads(bench_file.read_text())
+    line |= {
+        "depth_ref": None,
+        "image": str(bench_file.parent / "rgb.png"),
+        "mask": str(bench_file.parent / "mask.png"),
+    }
+    (tmp_path / "bench.jsonl").write_text(json.dumps(line) + "\n")
+    args = [
+        "eval",
+        "run",
+        "--model",
+        str(folder),
+        "--bench",
+        str(tmp_path / "bench.jsonl"),
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert "query 't' has no depth map" in err and "--depth DEPTH_DIR" in err and "--depth-model MODEL_DIR" in err

@@ -45,7 +45,15 @@ def processor():
 
 def _data_config(path, workers=0):
     return ml_collections.ConfigDict(
-        dict(path=str(path), split="train", seq_len=SEQ_LEN, image_size=32, shuffle_seed=7, num_workers=workers)
+        dict(
+            path=str(path),
+            split="train",
+            seq_len=SEQ_LEN,
+            max_answer_tokens=SEQ_LEN,
+            image_size=32,
+            shuffle_seed=7,
+            num_workers=workers,
+        )
     )
 
 

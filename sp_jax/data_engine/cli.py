@@ -2,8 +2,8 @@
 
     sp-jax data synth --out DIR --scenes N [--size H,W] [--seed S] [--bench-scenes M] [--beam]
     sp-jax data build --source detections --input DET.json --out DIR [--seed S] [--beam]
-    sp-jax data build --source roboafford-json --input DATA.json --depth DIR --intrinsics FILE
-                      [--depth-scale-mm X] [--coords abs|norm] --out DIR [--beam]
+    sp-jax data build --source roboafford-json --input DATA.json (--depth DIR | --depth-model DIR)
+                      --intrinsics FILE [--depth-scale-mm X] [--coords abs|norm] --out DIR [--beam]
 
 Output: `DIR/tfds/spatialpoint/1.0.0/` (read with `input_pipeline.tfds_builder.RecordSource`), `DIR/bench.jsonl` with
 `DIR/{images,depth,masks}/` (synth: the bench scenes; detections: every air query), and `DIR/build_report.json`.
@@ -20,6 +20,7 @@ from pathlib import Path
 from sp_jax.data_engine import detections, lifting, samples
 from sp_jax.data_engine import report as rep
 from sp_jax.data_engine.frames import InputError
+from sp_jax.depth_estimation import DepthEstimationError, DepthEstimator
 from sp_jax.input_pipeline import tfds_builder
 
 
@@ -46,6 +47,9 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--out", required=True, type=Path)
     build.add_argument("--seed", type=int, default=0)
     build.add_argument("--depth", type=Path, help="roboafford-json: folder of depth PNGs named like the images")
+    build.add_argument(
+        "--depth-model", type=Path, help="roboafford-json without depth maps: a metric depth-estimation model folder"
+    )
     build.add_argument("--depth-scale-mm", type=float, default=1.0, help="millimetres per depth PNG unit")
     build.add_argument("--intrinsics", type=Path, help="roboafford-json: JSON with fx, fy, cx, cy")
     build.add_argument("--coords", choices=("abs", "norm"), default="abs", help="pixel or 0..1 point coordinates")
@@ -99,10 +103,17 @@ def build(args: argparse.Namespace) -> rep.BuildReport:
                 writer.add(frame, qas)
             pairs += [(frame, qa) for qa in qas]
     else:
-        if args.depth is None or args.intrinsics is None:
-            raise InputError(rep.BAD_FIELD, "--source roboafford-json needs --depth DIR and --intrinsics FILE")
+        if (args.depth is None) == (args.depth_model is None) or args.intrinsics is None:
+            raise InputError(
+                rep.BAD_FIELD,
+                "--source roboafford-json needs --intrinsics FILE and one of --depth DIR (depth PNGs named like the "
+                "images) or --depth-model DIR (a metric depth-estimation model, for RGB-only sources)",
+            )
+        estimate = DepthEstimator(args.depth_model) if args.depth_model is not None else None
         pairs = list(
-            lifting.read_records(args.input, args.depth, args.intrinsics, report, args.depth_scale_mm, args.coords)
+            lifting.read_records(
+                args.input, args.depth, args.intrinsics, report, args.depth_scale_mm, args.coords, estimate
+            )
         )
     report.require("queries")
     if writer is not None:
@@ -118,7 +129,7 @@ def main(argv: list[str]) -> int:
     start = time.perf_counter()
     try:
         report = synth(args) if args.command == "synth" else build(args)
-    except (InputError, rep.NothingValidError, tfds_builder.RecordError) as e:
+    except (InputError, rep.NothingValidError, tfds_builder.RecordError, DepthEstimationError) as e:
         print(f"sp-jax data {args.command}: error: {e}", file=sys.stderr)
         return 1
     report.write(args.out / "build_report.json")

@@ -2,15 +2,16 @@
 
 Each record: `{"id", "image", "conversations": [{"from": "human", "value": "<image>\\n..."}, {"from": "gpt", "value":
 "[(x, y), ...]"}], "category"?}`; points are absolute pixels (`coords="abs"`, RoboAfford) or fractions of the image
-size (`coords="norm"`, RoboPoint). Depth comes from `depth_dir/<image stem>.png`. The paper lifts RoboAfford this way
-with monocular depth (§3.1).
+size (`coords="norm"`, RoboPoint). Depth comes from `depth_dir/<image stem>.png`, or, for RGB-only sources, from a
+depth estimator (`sp_jax.depth_estimation.DepthEstimator`, metric mm); the paper lifts RoboAfford this way with
+monocular depth (§3.1). Points are lifted by the pixel rules of docs/data_formats.md (`touchable.lift`).
 """
 
 from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -38,11 +39,30 @@ def _turns(record: dict, where: str) -> tuple[str, str]:
     return question, conv[1]["value"]
 
 
+DepthFn = Callable[[str, np.ndarray], np.ndarray]  # (image path, RGB uint8 [H, W, 3]) -> depth uint16 mm [H, W]
+
+
+def depth_from_folder(depth_dir: Path, depth_scale_mm: float) -> DepthFn:
+    """Depth maps `depth_dir/<image stem>.png` (value x `depth_scale_mm` mm)."""
+    return lambda image, rgb: read_depth(depth_dir / f"{Path(image).stem}.png", depth_scale_mm)
+
+
+def depth_from_estimator(estimate: Callable[[np.ndarray], np.ndarray]) -> DepthFn:
+    """Estimated depth, once per image (records often share one)."""
+    cache: dict[str, np.ndarray] = {}
+
+    def depth(image: str, rgb: np.ndarray) -> np.ndarray:
+        if image not in cache:
+            cache[image] = estimate(rgb)
+        return cache[image]
+
+    return depth
+
+
 def lift_record(
     record: dict,
     root: Path,
-    depth_dir: Path,
-    depth_scale_mm: float,
+    depth_of: DepthFn,
     intrinsics: tuple,
     coords: str,
     report: rep.BuildReport,
@@ -55,7 +75,7 @@ def lift_record(
     where = f"{where} ({rid!r})"
     question, answer = _turns(record, where)
     rgb = read_rgb(root / record["image"])
-    depth = read_depth(depth_dir / f"{Path(record['image']).stem}.png", depth_scale_mm)
+    depth = depth_of(record["image"], rgb)
     h, w = rgb.shape[:2]
     if depth.shape != (h, w):
         raise InputError(rep.DEPTH_SIZE, f"{where}: depth {depth.shape[::-1]} vs image {(w, h)}")
@@ -87,15 +107,24 @@ def lift_record(
 
 def read_records(
     path: str | Path,
-    depth_dir: str | Path,
+    depth_dir: str | Path | None,
     intrinsics_file: str | Path,
     report: rep.BuildReport,
     depth_scale_mm: float = 1.0,
     coords: str = "abs",
+    estimate_depth: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Iterator[tuple[Frame, QA]]:
-    """Lift every usable record of a LLaVA-style JSON list; the others are skipped under a named reason."""
+    """Lift every usable record of a LLaVA-style JSON list; the others are skipped under a named reason. Depth: the
+    maps in `depth_dir`, else `estimate_depth` (RGB uint8 [H, W, 3] -> uint16 mm [H, W]); exactly one is needed."""
     if coords not in ("abs", "norm"):
         raise ValueError(f"coords must be 'abs' or 'norm', got {coords!r}")
+    if (depth_dir is None) == (estimate_depth is None):
+        raise ValueError("read_records needs depth maps (depth_dir) or a depth estimator (estimate_depth), one of them")
+    depth_of = (
+        depth_from_folder(Path(depth_dir), depth_scale_mm)
+        if depth_dir is not None
+        else depth_from_estimator(estimate_depth)
+    )
     path = Path(path)
     intrinsics = read_intrinsics(Path(intrinsics_file))
     try:
@@ -106,9 +135,7 @@ def read_records(
         raise InputError(rep.BAD_FIELD, f"{path}: expected a JSON list of records")
     for n, record in enumerate(records):
         try:
-            yield lift_record(
-                record, path.parent, Path(depth_dir), depth_scale_mm, intrinsics, coords, report, f"{path}: record {n}"
-            )
+            yield lift_record(record, path.parent, depth_of, intrinsics, coords, report, f"{path}: record {n}")
         except InputError as e:
             report.skip(e.reason, str(e))
         else:

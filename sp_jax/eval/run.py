@@ -41,20 +41,36 @@ def model_input(q: Query) -> ModelInput:
 def model_generate_fn(
     model_dir: str | Path, sampling: Any, max_new_tokens: int, seed: int = 0, processor_config: Any = None
 ) -> GenerateFn:
-    """`hf.from_pretrained(model_dir)` with the folder's tokenizer (else the bundled Qwen3 one) -> `generate_fn_for`."""
+    """`hf.from_pretrained(model_dir)` with the folder's tokenizer (else the bundled Qwen3 one) and the preprocessing
+    it was trained with (`processor_config_from_folder`, unless `processor_config` is given) -> `generate_fn_for`."""
     from sp_jax import hf, tokenizer  # the model stack is only needed here, not for scoring
+    from sp_jax.input_pipeline import processor as proc
 
     model = hf.from_pretrained(model_dir)
     has_tokenizer = any((Path(model_dir) / f).is_file() for f in ("tokenizer.json", "tokenizer_config.json"))
     tok = tokenizer.load_tokenizer(model_dir if has_tokenizer else None)
-    return generate_fn_for(model, tok, sampling, max_new_tokens, seed, processor_config)
+    processor_config = processor_config or proc.processor_config_from_folder(model_dir)
+    return generate_fn_for(model, tok, sampling, max_new_tokens, processor_config, seed)
+
+
+def missing_depth_message(q: Query, depth_input: str) -> str:
+    """What to do when a depth model meets a query without depth (RoboAfford-Eval ships none)."""
+    return (
+        f"{q.where}: query {q.id!r} has no depth map, and this model reads depth (depth.input = {depth_input!r}). "
+        "Give the bench depth: a 'depth' field per line (16-bit PNG in mm), e.g. `sp-jax bench roboafford --src SRC "
+        "--out DIR --depth DEPTH_DIR` (DEPTH_DIR/<image stem>.png, mm) or `--depth-model MODEL_DIR` (a metric "
+        "depth-estimation model, e.g. Depth-Anything-V2-Metric); or evaluate an RGB-only model"
+    )
 
 
 def generate_fn_for(
-    model: Any, tok: Any, sampling: Any, max_new_tokens: int, seed: int = 0, processor_config: Any = None
+    model: Any, tok: Any, sampling: Any, max_new_tokens: int, processor_config: Any, seed: int = 0
 ) -> GenerateFn:
     """Adapter from an `hf.Model` to a GenerateFn: the input pipeline's `Processor` + left-padded `collate` + the
     jitted decode loop (`generate.generate_jit`), decoded with `tok` (special tokens skipped).
+
+    `processor_config` is the preprocessing the model was trained with (a folder's `processor_config_from_folder`,
+    or the training config's `pipeline.processor_config`): there is no default, so train and inference agree.
 
     Depth goes to the model only when its config has a depth input; an RGB-only model ignores the bench's depth.
     Shapes are bucketed (`hf.api.bucket`) so batches reuse compiled programs.
@@ -66,7 +82,7 @@ def generate_fn_for(
     from sp_jax.hf.api import bucket
     from sp_jax.input_pipeline import processor as proc
 
-    processor = proc.Processor(model.config, processor_config or proc.ProcessorConfig(), tok)
+    processor = proc.Processor(model.config, processor_config, tok)
     eos = model.generation_config.get("eos_token_id", model.config.text.eos_token_id)
     eos_ids = tuple(int(e) for e in (eos if isinstance(eos, list | tuple) else [eos]))
     pad_id = int(model.generation_config.get("pad_token_id", processor.pad_id))
@@ -75,6 +91,8 @@ def generate_fn_for(
     def generate(queries: Sequence[Query]) -> list[str]:
         examples = []
         for q in queries:
+            if processor.depth_enabled and q.model_depth is None:
+                raise bench_lib.BenchError(missing_depth_message(q, model.config.depth.input))
             x = model_input(q)
             depth = x.depth_mm if processor.depth_enabled else None
             examples.append(processor(x.rgb, depth, x.instruction, intrinsics=x.intrinsics))

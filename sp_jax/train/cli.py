@@ -97,9 +97,18 @@ def main(argv: list[str]) -> int:
 
 
 def export_model(config: ml_collections.ConfigDict, params: Any, path: Path) -> Path:
-    """The finished stage's parameters as an sp-jax folder (config.json, orbax params, tokenizer/processor files)."""
+    """The finished stage's parameters as an sp-jax folder (config.json, orbax params, tokenizer/processor files);
+    its `preprocessor_config.json` records the image resize the model was trained with, for every inference path."""
     from sp_jax import tokenizer  # noqa: PLC0415
     from sp_jax.configs.common import model_config_from  # noqa: PLC0415
     from sp_jax.hf.checkpoint import save_sp_jax_folder  # noqa: PLC0415
+    from sp_jax.input_pipeline.pipeline import processor_config  # noqa: PLC0415
 
-    return save_sp_jax_folder(model_config_from(config), params, path, write_extra=tokenizer.save_tokenizer_files)
+    model_config = model_config_from(config)
+    preprocessor = processor_config(config.data).to_hf_preprocessor_config(model_config.vision)
+    return save_sp_jax_folder(
+        model_config,
+        params,
+        path,
+        write_extra=lambda folder: tokenizer.save_tokenizer_files(folder, preprocessor_config=preprocessor),
+    )

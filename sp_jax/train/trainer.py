@@ -104,8 +104,10 @@ def bench_hook(config: ml_collections.ConfigDict, model_cfg: Any, workdir: Path)
     from sp_jax.eval import run as eval_run  # noqa: PLC0415
     from sp_jax.generate import PAPER_SAMPLING  # noqa: PLC0415
     from sp_jax.hf.api import Model as HFModel  # noqa: PLC0415
+    from sp_jax.input_pipeline.pipeline import processor_config  # noqa: PLC0415
 
     tok = tokenizer.load_tokenizer()
+    preprocessing = processor_config(config.data)  # what the model trains with (and its export records)
 
     def flatten(prefix: str, tree: Any) -> dict[str, float]:
         if isinstance(tree, dict):
@@ -114,7 +116,12 @@ def bench_hook(config: ml_collections.ConfigDict, model_cfg: Any, workdir: Path)
 
     def hook(step: int, state: TrainState) -> dict[str, float]:
         generate = eval_run.generate_fn_for(
-            HFModel(model_cfg, state.params), tok, PAPER_SAMPLING, config.data.max_answer_tokens, config.train.seed
+            HFModel(model_cfg, state.params),
+            tok,
+            PAPER_SAMPLING,
+            config.data.max_answer_tokens,
+            preprocessing,
+            config.train.seed,
         )
         scores = eval_run.run(config.train.eval_bench, generate, workdir / "eval" / f"step_{step}")
         return flatten("eval", scores.metrics)
