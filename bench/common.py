@@ -1,4 +1,4 @@
-"""Shared bench helpers: threads, machine info, timing, the matmul peak, the spec §8.3 baseline config, the HF twin
+"""Shared bench helpers: threads, machine info, timing, the matmul peak, the small baseline config, the HF twin
 with identical weights, SpatialPoint-shaped batches, and the one-JSON-object output.
 
 Every bench prints exactly one JSON object on stdout (progress goes to stderr). Timings are the median of several runs
@@ -161,7 +161,7 @@ def emit(result: dict[str, Any]) -> None:
 
 
 def baseline_config(tiny: bool = False):
-    """The spec §8.3 small baseline (100.0M parameters, RGB-only Qwen3-VL, tied) or, `tiny`, a microscopic one.
+    """The small baseline (docs/performance.md; 100.0M, RGB-only Qwen3-VL, tied) or, `tiny`, a microscopic one.
 
     Scan over layers (the project default), no remat, f32 compute and parameters.
     """
@@ -324,7 +324,7 @@ def torch_inputs(hf_batch: dict[str, np.ndarray], keys: tuple[str, ...]) -> dict
     return {k: torch.from_numpy(np.ascontiguousarray(hf_batch[k])) for k in keys}
 
 
-# --- FLOPs (qwen3vl_spec §7.4) ----------------------------------------------------------------------------------------
+# --- FLOPs (docs/qwen3vl.md) ----------------------------------------------------------------------------------------
 
 
 def text_forward_flops(config, tokens_per_sample: int, head_positions: int) -> dict[str, float]:
@@ -341,7 +341,7 @@ def text_forward_flops(config, tokens_per_sample: int, head_positions: int) -> d
 
 
 def vision_forward_flops(config, patches: int) -> float:
-    """Forward FLOPs of the vision tower on one image of `patches` patches (spec §7.4)."""
+    """Forward FLOPs of the vision tower on one image of `patches` patches (docs/qwen3vl.md)."""
     v = config.vision
     d, merged = v.hidden_size, 4 * v.hidden_size
     per_patch = 2 * (v.depth * (4 * d * d + 2 * d * v.intermediate_size) + v.patch_dim * d)

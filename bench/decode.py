@@ -2,7 +2,7 @@
 `while_loop` decode of `sp_jax.generate`) vs HF transformers `generate` with its KV cache, same weights, same prompts,
 batch 1 and 4. Prints one JSON object `{"batch_1": {...}, "batch_4": {...}, ...}`.
 
-    python bench/decode.py          # spec §8.3 small baseline, one 224x224 image + 33-token instruction (T=92)
+    python bench/decode.py          # small baseline (docs/performance.md): 224x224 image + 33-token instruction (T=92)
     python bench/decode.py --tiny   # microscopic smoke run
 
 Tokens/s = batch x 32 / wall time of one whole `generate` call (prefill included), median after warm-ups. Exactly 32

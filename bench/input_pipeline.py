@@ -1,4 +1,4 @@
-"""Input-pipeline throughput against the train step's consumption (DESIGN §11). Prints one JSON object.
+"""Input-pipeline throughput against the train step's consumption (docs/performance.md). Prints one JSON object.
 
 Builds a synthetic TFDS data set with the data engine, then times the grain pipeline at the demo config's sizes
 (image_size, seq_len, batch size, depth encoding) with 0, 1 and 2 worker processes: steady-state samples/s after the

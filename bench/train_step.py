@@ -2,14 +2,14 @@
 `Qwen3VLForConditionalGeneration` + `torch.optim.AdamW`, same weights, same SpatialPoint-shaped batch. Prints one JSON
 object.
 
-    python bench/train_step.py            # spec §8.3 small baseline: B=4, one 224x224 image, T=113, 21 answer tokens
+    python bench/train_step.py            # small baseline (docs/performance.md): B=4, 224x224, T=113, 21 answer tokens
     python bench/train_step.py --tiny     # microscopic smoke run (seconds)
 
 Both sides do the same optimiser step: loss on the answer tokens only (mean over them), global-norm clipping at 1.0,
 AdamW (lr 1e-5, b=(0.9, 0.999), eps 1e-8, no weight decay), f32, RGB-only Qwen3-VL (`depth.input='none'`). PyTorch
 runs with `torch.set_num_threads(2)`; XLA:CPU with its defaults (one device, its own thread pool over all cores).
 
-FLOPs (qwen3vl_spec §7.4, multiply-add = 2, training = 3x forward) count what each side computes: sp-jax applies the
+FLOPs (docs/qwen3vl.md, multiply-add = 2, training = 3x forward) count what each side computes: sp-jax applies the
 151936-wide LM head only at the supervised positions (in `--logits-chunk` row chunks, the last one padded), HF at
 every position. `achieved_flops_per_s`
 is sp-jax's counted FLOPs per step over its median step time; `matmul_peak_flops_per_s` is the best rate of a large

@@ -103,7 +103,7 @@ class TextConfig:
 
 @dataclasses.dataclass(frozen=True)
 class DepthConfig:
-    """SpatialPoint's switches (DESIGN §2). `input="none"` is plain Qwen3-VL (RGB only)."""
+    """SpatialPoint's switches (docs/spatialpoint.md). `input="none"` is plain Qwen3-VL (RGB only)."""
 
     input: DepthInput = "spatialbot"
     tower: DepthTower = "dual"

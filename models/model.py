@@ -1,4 +1,4 @@
-"""The full model: SpatialPoint = Qwen3-VL (vision tower + Qwen3 decoder) + a depth tower (DESIGN §2).
+"""The full model: SpatialPoint = Qwen3-VL (vision tower + Qwen3 decoder) + a depth tower (docs/spatialpoint.md).
 
 Functional API, every method a pure function of `(params, inputs)`:
 

@@ -1,4 +1,4 @@
-"""Qwen3-VL vision tower (HF `Qwen3VLVisionModel`, qwen3vl_spec §1) in Flax Linen.
+"""Qwen3-VL vision tower (HF `Qwen3VLVisionModel`, docs/qwen3vl.md) in Flax Linen.
 
 Input is the packed dict of `models.vision_layout.vision_inputs` (all images of a batch in one sequence of N patches,
 merge-block-major); output is the final merger's tokens `[N/4, O]` and one DeepStack merger output per
@@ -196,7 +196,7 @@ class VisionTower(nn.Module):
             v.num_position_embeddings,
             v.hidden_size,
             embedding_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vit_pos", "vit_embed")),
-            dtype=jnp.float32,  # the bilinear sum is done in float32 (spec §1.3)
+            dtype=jnp.float32,  # the bilinear sum is done in float32 (docs/qwen3vl.md)
             param_dtype=self._param_dtype,
         )
         self.blocks = layers.remat(_Block, rt.remat_policy, prevent_cse=False)(v, name="blocks", **kw)

@@ -1,15 +1,15 @@
 """Host-side (numpy) patch metadata for the vision tower: everything it needs besides the pixels.
 
 All images (and video frames) of a batch are packed into one sequence of N patches, in image order, each image in
-HF's merge-block-major order `(t, block_row, block_col, in_row, in_col)` (qwen3vl_spec §1.1). `vision_inputs` returns
+HF's merge-block-major order `(t, block_row, block_col, in_row, in_col)` (docs/qwen3vl.md). `vision_inputs` returns
 the dict the jitted `VisionTower` reads — `batch["rgb"]` / `batch["depth"]` of docs/architecture.md:
 
 | key                | shape           | meaning                                                                     |
 |--------------------|-----------------|-----------------------------------------------------------------------------|
 | `pixel_values`     | `[N, C*Tp*p*p]` | patch rows (only when `pixel_values` is passed); padding rows are zero      |
-| `positions`        | `[N, 2]` int32  | (row, col) of the patch in its image's patch grid, for the 2D rope (§1.4)   |
+| `positions`        | `[N, 2]` int32  | (row, col) of the patch in its image's patch grid, for the 2D rope   |
 | `pos_embed_index`  | `[N, 4]` int32  | position-table rows of the bilinear taps (a0,b0), (a0,b1), (a1,b0), (a1,b1) |
-| `pos_embed_weight` | `[N, 4]` f32    | their align-corners bilinear weights, HF 5.x closed form (§1.3)             |
+| `pos_embed_weight` | `[N, 4]` f32    | their align-corners bilinear weights, HF 5.x closed form             |
 | `segment_ids`      | `[N]` int32     | 1, 2, ... one per frame (attention is block-diagonal over them); 0 = pad    |
 
 With `pad_patches_to` the arrays are padded at the end to that static length (a multiple of m*m); padding patches

@@ -1,4 +1,4 @@
-"""Depth encodings for the depth tower (DESIGN §4): uint16 millimetres → a 3-channel uint8 image.
+"""Depth encodings for the depth tower (docs/spatialpoint.md): uint16 millimetres → a 3-channel uint8 image.
 
 Depth is always uint16 mm with 0 = invalid. It is resized with nearest neighbour *before* encoding, because the
 bit-packed `spatialbot` channels (and the quantised `xyz` channels) do not survive interpolation. The encoded image is

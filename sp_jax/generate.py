@@ -2,7 +2,7 @@
 
 Prompts are LEFT padded (`attention_mask` 0 at the start of a row), so every row's last prompt token sits at index
 T-1 and the new tokens of all rows are written to the same cache slots. Positions continue with the rope delta
-(qwen3vl_spec §3): the n-th new token of row b gets `len_b + n + delta_b` on all three M-RoPE axes, where `len_b` is
+(docs/qwen3vl.md): the n-th new token of row b gets `len_b + n + delta_b` on all three M-RoPE axes, where `len_b` is
 the row's number of real prompt tokens. DeepStack and the vision towers run only in the prefill.
 
 Sampling follows HF's processor order: temperature, then top-k, then top-p (nucleus; a token is kept while the

@@ -1,4 +1,4 @@
-"""Camera-frame geometry shared by the data engine and the evaluation (DESIGN §3, §5, §6).
+"""Camera-frame geometry shared by the data engine and the evaluation (docs/evaluation.md, docs/data_formats.md).
 
 Frame: OpenCV camera frame, metres — x right, y down, z forward (away from the camera). Pixel coordinates follow the
 OpenCV convention too: integer coordinates are pixel centres, column x, row y. Everything here is plain numpy on the
@@ -102,7 +102,7 @@ DIRECTIONS: np.ndarray = np.array([d for d in itertools.product((-1, 0, 1), repe
 DIRECTIONS /= np.linalg.norm(DIRECTIONS, axis=-1, keepdims=True)
 DIRECTIONS.setflags(write=False)
 
-# Words per axis and sign (DESIGN §5): left -x, right +x, above -y, below +y, in front of -z, behind +z.
+# Words per axis and sign: left -x, right +x, above -y, below +y, in front of -z, behind +z.
 _AXIS_WORDS = (("left", "right"), ("above", "below"), ("in front of", "behind"))
 
 
@@ -150,7 +150,7 @@ class Box:
 
     @property
     def body_length(self) -> float:
-        """Half the box diagonal (DESIGN §5): the unit of body-length queries."""
+        """Half the box diagonal: the unit of body-length queries."""
         return float(np.linalg.norm(self.size) / 2)
 
     def inflate(self, margin_m: float) -> Box:
@@ -163,7 +163,7 @@ class Box:
 
 
 def proxy_box(points: np.ndarray, lo_pct: float = 2.0, hi_pct: float = 98.0) -> Box:
-    """An object's proxy box: per-axis percentile trim of its lifted mask points `[N, 3]` (DESIGN §5)."""
+    """An object's proxy box: per-axis percentile trim of its lifted mask points `[N, 3]` (docs/evaluation.md)."""
     pts = _points(points, 3, "points")
     if pts.shape[0] == 0:
         raise ValueError("proxy_box needs at least one point (the mask has no pixel with valid depth)")
@@ -175,7 +175,7 @@ def proxy_box(points: np.ndarray, lo_pct: float = 2.0, hi_pct: float = 98.0) -> 
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# Relations (DESIGN §6).
+# Relations (docs/evaluation.md).
 
 
 def in_cone(p: np.ndarray, anchor: np.ndarray, direction: np.ndarray, max_angle_deg: float = 30.0) -> np.ndarray:

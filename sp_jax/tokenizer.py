@@ -1,4 +1,4 @@
-"""The Qwen3 tokenizer with the Qwen3-VL chat template and SpatialPoint's depth tokens (DESIGN §3).
+"""The Qwen3 tokenizer with the Qwen3-VL chat template and SpatialPoint's depth tokens (docs/spatialpoint.md).
 
 `load_tokenizer()` reads an ordinary HF tokenizer folder with `AutoTokenizer.from_pretrained`, so a real Qwen3-VL
 checkpoint's tokenizer works the same as the default one: the Qwen3 BPE files that the PyPI package

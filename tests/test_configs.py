@@ -52,7 +52,7 @@ def test_overrides_and_unknown_keys(tmp_path):
 
 
 def test_flops_match_the_spec_numbers():
-    # qwen3vl_spec §7.4: 4B LM matmuls 8.045 GFLOP/token incl. lm_head, 589,824 FLOPs per context key; vision
+    # docs/qwen3vl.md (FLOPs): 4B LM matmuls 8.045 GFLOP/token incl. lm_head, 589,824 FLOPs per context key; vision
     # 661.7 MFLOP/patch + 98,304 per patch of the image.
     cfg = ModelConfig()
     per_token = metrics.train_flops_per_step(cfg.replace(depth={"input": "none"}), 1, 1, 1, 0) / 3

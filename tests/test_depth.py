@@ -1,4 +1,4 @@
-"""Depth encodings (DESIGN §4): lossless spatialbot packing, range encodings, nearest resize, input validation."""
+"""Depth encodings (docs/spatialpoint.md): lossless spatialbot packing, range encodings, nearest resize, bad input."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""M-RoPE positions vs HF `Qwen3VLModel.get_rope_index`, the spec §8.1 worked example, and the depth segment modes."""
+"""M-RoPE positions vs HF `Qwen3VLModel.get_rope_index`, a hand-worked example, and the depth segment modes."""
 
 import functools
 import types

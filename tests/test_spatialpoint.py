@@ -1,4 +1,4 @@
-"""SpatialPoint's switches (DESIGN §2) in the JAX model, and its logits against the PyTorch SpatialPoint module.
+"""SpatialPoint's switches (docs/spatialpoint.md) in the JAX model; its logits against the PyTorch SpatialPoint module.
 
 One tiny network with the real Qwen3-VL token ids (so the real processor and tokenizer build the inputs) and the
 full 151936-row vocabulary. Its weights come from a random PyTorch SpatialPoint (`sp_jax.hf.torch_spatialpoint`, a

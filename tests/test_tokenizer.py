@@ -46,7 +46,7 @@ def test_chat_template_renders_the_qwen3vl_user_turn(tok):
         "<|im_start|>assistant\n"
     )
     ids = tok(text).input_ids
-    assert ids[:3] == [151644, 872, 198] and ids[-3:] == [151644, 77091, 198]  # spec §4.1: user, assistant, \n
+    assert ids[:3] == [151644, 872, 198] and ids[-3:] == [151644, 77091, 198]  # Qwen's ids: user, assistant, \n
 
 
 def test_save_and_reload(tok, tmp_path):

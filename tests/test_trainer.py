@@ -138,7 +138,8 @@ def test_resume_refuses_to_cross_stages_and_stage_errors(data_path, tmp_path):
         trainer.train(spatial, tmp_path / "s2", model=tiny())
     too_long = config(data_path)
     too_long.data.max_answer_tokens = 4
-    with pytest.raises(ValueError, match="step 1: row 0 has .* supervised tokens > config.data.max_answer_tokens 4"):
+    # Caught when the pipeline starts, naming the record, not at the step that meets it.
+    with pytest.raises(ValueError, match=r"record '.*': its answer is \d+ tokens .*max_answer_tokens = 4"):
         trainer.train(too_long, tmp_path / "long", model=tiny())
 
 

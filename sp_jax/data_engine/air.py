@@ -1,10 +1,11 @@
 """Air QA from detections: free-space (u, v, Z) targets from objects' 3D relations (paper §3.1, supplement §A).
 
-Detections (caption + mask) are lifted through the depth map into camera-frame proxy boxes (DESIGN §5); queries over
-the 26 directions come in the five subtypes of Table 1. Every target is quantised to its (u, v, Z) answer first and
-the *reconstructed* point is then checked with the scorer's own rules (sp_jax.geometry: 30° cone or 10-90 % / 10 cm
-corridor, free space with a 2 cm margin, |r - r*| well inside 5 cm), inside the image, and not hidden behind an
-observed surface that belongs to no detected object (the table or a wall: space the detections say nothing about).
+Detections (caption + mask) are lifted through the depth map into camera-frame proxy boxes (docs/evaluation.md);
+queries over the 26 directions come in the five subtypes of Table 1. Every target is quantised to its (u, v, Z) answer
+first and the *reconstructed* point is then checked with the scorer's own rules (sp_jax.geometry: 30° cone or
+10-90 % / 10 cm corridor, free space with a 2 cm margin, |r - r*| well inside 5 cm), inside the image, and not hidden
+behind an observed surface that belongs to no detected object (the table or a wall: space the detections say nothing
+about).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from sp_jax.data_engine.frames import QA, Frame
 
 SUBTYPES = ("direction", "direction_offset", "body_length", "between", "between_offset")
 MIN_LIFTED = 10  # an object needs this many pixels with valid depth for a proxy box
-CONE_DEG, CORRIDOR_M, BETWEEN = 30.0, 0.10, (0.1, 0.9)  # the scorer's rules (DESIGN §6)
+CONE_DEG, CORRIDOR_M, BETWEEN = 30.0, 0.10, (0.1, 0.9)  # the scorer's rules (docs/evaluation.md)
 FREE_MARGIN_M = 0.02
 DISTANCE_TOL_M = 0.01  # generated targets are this close to the required distance (the metric allows 5 cm)
 HIDDEN_TOL_MM = 10  # a target this far behind an unexplained surface counts as hidden

@@ -48,13 +48,14 @@ def depth_from_folder(depth_dir: Path, depth_scale_mm: float) -> DepthFn:
 
 
 def depth_from_estimator(estimate: Callable[[np.ndarray], np.ndarray]) -> DepthFn:
-    """Estimated depth, once per image (records often share one)."""
-    cache: dict[str, np.ndarray] = {}
+    """Estimated depth; consecutive records on the same image (the usual layout) reuse one estimate."""
+    last: dict[str, np.ndarray] = {}
 
     def depth(image: str, rgb: np.ndarray) -> np.ndarray:
-        if image not in cache:
-            cache[image] = estimate(rgb)
-        return cache[image]
+        if image not in last:
+            last.clear()
+            last[image] = estimate(rgb)
+        return last[image]
 
     return depth
 

@@ -1,4 +1,4 @@
-"""Training FLOPs (qwen3vl_spec §7.4) for MFU, the device peak FLOP/s, the metrics writer (JSONL + TensorBoard)."""
+"""Training FLOPs (docs/qwen3vl.md) for MFU, the device peak FLOP/s, the metrics writer (JSONL + TensorBoard)."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ PEAK_FLOPS: dict[str, float] = {
 
 
 def vision_forward_flops(v: VisionConfig, patches: int) -> float:
-    """Forward FLOPs of one tower on one image of `patches` patches (spec §7.4; attention within the image)."""
+    """Forward FLOPs of one tower on one image of `patches` patches (docs/qwen3vl.md; attention within the image)."""
     d, merged = v.hidden_size, 4 * v.hidden_size
     per_patch = 2 * (v.depth * (4 * d * d + 2 * d * v.intermediate_size) + v.patch_dim * d)
     per_patch += 2 * (1 + len(v.deepstack_visual_indexes)) * (merged * merged + merged * v.out_hidden_size) / 4
