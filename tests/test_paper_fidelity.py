@@ -196,9 +196,12 @@ def test_4b_config_has_room_for_ten_points():
     from sp_jax.input_pipeline import processor as proc
     from sp_jax.models.config import ModelConfig
 
-    processor = proc.Processor(ModelConfig(), proc.ProcessorConfig(), tk.load_tokenizer())
-    [ten] = processor.supervised_tokens([pts.format_points([(999, 999, 65535)] * 10)])
+    tok = tk.load_tokenizer()
+    ten = len(tok(pts.format_points([(999, 999, 65535)] * 10)).input_ids) + 1  # the answer and its <|im_end|>
     assert ten == 171  # one token per digit
+    assert proc.Processor(ModelConfig(), proc.ProcessorConfig(), tok).supervised_tokens(
+        [pts.format_points([(999, 999, 65535)] * 10)]
+    ) == [ten]
     assert spatialpoint_4b.get_config().data.max_answer_tokens >= ten
 
 
