@@ -21,6 +21,7 @@ import ml_collections
 
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.input_pipeline import tfds_builder
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 
@@ -49,7 +50,7 @@ class Collate:
             pad_token_id,
         )
 
-    def __call__(self, examples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    def __call__(self, examples: Sequence[dict[str, Any]]) -> Batch:
         return processor_lib.collate(
             examples, self.vision, self.seq_len, self.pad_patches_to, "right", pad_token_id=self.pad_token_id
         )
@@ -89,13 +90,6 @@ def make_dataset(
     return ds.batch(batch_size, drop_remainder=True, batch_fn=collate)
 
 
-def processor_config(data_config: ml_collections.ConfigDict) -> processor_lib.ProcessorConfig:
-    """The preprocessing `config.data` trains with; the exported model folder records it, inference reads it back."""
-    size = data_config.image_size
-    size = (size, size) if isinstance(size, int) else tuple(size)
-    return processor_lib.ProcessorConfig(image_size=size, max_length=data_config.seq_len)
-
-
 def check_answer_budget(
     answers: Sequence[tuple[str, str]], processor: processor_lib.Processor, max_answer_tokens: int
 ) -> int:
@@ -130,10 +124,12 @@ def make_iterator(
     data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W)), `num_workers`,
       `shuffle_seed` (used unless `seed` is given).
     batch_size: per process. Shards default to `grain.sharding.ShardByJaxProcess()`.
-    The iterator yields batch dicts (docs/architecture.md) and has `get_state()` / `set_state(state)`. Before any
-    batch, every answer of the split is checked against `max_answer_tokens` (`check_answer_budget`).
+    The iterator yields `models.batch.Batch`es and has `get_state()` / `set_state(state)`. Before any batch, every
+    answer of the split is checked against `max_answer_tokens` (`check_answer_budget`).
     """
-    processor = processor_lib.Processor(model_config, processor_config(data_config), tokenizer)
+    processor = processor_lib.Processor(
+        model_config, processor_lib.ProcessorConfig.for_training(data_config), tokenizer
+    )
     source = tfds_builder.RecordSource(data_config.path, data_config.split)
     check_answer_budget(source.answers(), processor, data_config.max_answer_tokens)
     if shard_index is None or shard_count is None:

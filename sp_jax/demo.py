@@ -154,9 +154,9 @@ def evaluate_variant(config: ml_collections.ConfigDict, params: Any, step: int, 
 
 def processor_config(config: ml_collections.ConfigDict) -> Any:
     """The bench images at the training size and length (the synthetic data is rendered at it: nothing is resized)."""
-    from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
+    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
 
-    return pipeline.processor_config(config.data)
+    return ProcessorConfig.for_training(config.data)
 
 
 def image_dependence_of(
@@ -341,7 +341,7 @@ def draw_examples(scores: dict[str, metrics_lib.Scores], fig_dir: Path, per_cate
     return lines
 
 
-def write_report(
+def write_demo_report(
     workdir: Path,
     config: ml_collections.ConfigDict,
     scores: dict[str, metrics_lib.Scores],
@@ -463,7 +463,7 @@ def main(argv: list[str]) -> int:
     scores["baseline"] = score_dir(queries, base_dir / "predictions.jsonl")
     report_lib.write_report(scores["baseline"], base_dir)
     timings["total"] = time.perf_counter() - start
-    out = write_report(workdir, config, scores, dependence, timings, args)
+    out = write_demo_report(workdir, config, scores, dependence, timings, args)
     print(f"report: {workdir / 'report.md'}")
     for n, hs in out["headline"].items():
         for label, h in hs.items():

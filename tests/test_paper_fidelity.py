@@ -260,7 +260,7 @@ def _patch_grid_spy(monkeypatch) -> list:
     grids = []
 
     def fake_generate_jit(params, batch, deltas, key, **kwargs):
-        rgb = batch["rgb"]
+        rgb = batch.rgb
         real = np.asarray(rgb["segment_ids"]) > 0
         grids.append(tuple(int(x) + 1 for x in np.asarray(rgb["positions"])[real].max(axis=0)))
         return np.zeros((deltas.shape[0], 1), np.int32), 1
@@ -279,12 +279,14 @@ def test_exported_folder_records_the_training_image_size(exported_64):
 
 
 def test_predict_and_hf_api_use_the_folders_image_size(exported_64):
-    from sp_jax import hf, predict
+    from sp_jax import hf
+    from sp_jax.input_pipeline.processor import Processor
+    from sp_jax.sampler import Sampler
 
     _, model_config, _, folder, _ = exported_64
-    model = hf.from_pretrained(folder)
-    assert model.processor.target_size(480, 640) == (64, 64)  # `sp-jax predict` and hf.api's Model.predict
-    assert predict.load_processor(folder, model_config).target_size(480, 640) == (64, 64)
+    assert hf.from_pretrained(folder).processor.target_size(480, 640) == (64, 64)  # hf.api's Model.predict
+    assert Sampler.from_folder(folder).processor.target_size(480, 640) == (64, 64)  # `sp-jax predict`, eval run
+    assert Processor.from_folder(folder, model_config).target_size(480, 640) == (64, 64)
 
 
 def test_eval_run_feeds_the_training_image_size(exported_64, monkeypatch, tmp_path):
@@ -300,13 +302,13 @@ def test_eval_run_feeds_the_training_image_size(exported_64, monkeypatch, tmp_pa
 def test_periodic_bench_eval_feeds_the_training_image_size(exported_64, monkeypatch, tmp_path):
     import types
 
-    from sp_jax.train import trainer
+    from sp_jax.eval import run
 
     config, model_config, params, _, bench_file = exported_64
     config = config.copy_and_resolve_references()
     config.train.eval_bench = str(bench_file)
     grids = _patch_grid_spy(monkeypatch)
-    trainer.bench_hook(config, model_config, tmp_path)(1, types.SimpleNamespace(params=params))
+    run.periodic_eval_hook(config, model_config, tmp_path)(1, types.SimpleNamespace(params=params))
     assert grids == [(4, 4)]
 
 
