@@ -222,7 +222,7 @@ def test_pipeline_start_names_the_record_whose_answer_is_too_long(tmp_path):
         pipeline.make_iterator(data, config, batch_size=1)
     data.max_answer_tokens = 137
     it, n = pipeline.make_iterator(data, config, batch_size=1)
-    assert n == 3 and next(it)["input_ids"].shape == (1, 512)
+    assert n == 3 and next(it).input_ids.shape == (1, 512)
 
 
 @pytest.fixture(scope="module")
