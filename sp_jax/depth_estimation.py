@@ -15,12 +15,14 @@ from typing import Any
 
 import numpy as np
 
+from sp_jax.errors import UserError
+
 # Model types whose output is metric depth in metres. Depth Anything says so in its config (`depth_estimation_type`);
 # relative-depth models (disparity up to scale, e.g. DPT/MiDaS, Depth Anything "relative") cannot give millimetres.
 METRIC_MODEL_TYPES = ("zoedepth", "depth_pro", "prompt_depth_anything")
 
 
-class DepthEstimationError(ValueError):
+class DepthEstimationError(UserError):
     """A folder that is not a usable metric depth-estimation model; the message says what to supply instead."""
 
 
