@@ -36,7 +36,7 @@ def vision_forward_flops(v: VisionConfig, patches: int) -> float:
 
 
 def text_forward_flops(cfg: ModelConfig, tokens_per_sample: int, head_positions: float) -> dict[str, float]:
-    """Forward FLOPs of the decoder on one sample (spec §7.4): matmuls over `tokens_per_sample`, causal attention
+    """Forward FLOPs of the decoder on one sample (docs/qwen3vl.md): matmuls over `tokens_per_sample`, causal attention
     (S/2 keys on average) and the LM head at `head_positions` positions."""
     t = cfg.text
     nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
