@@ -2,7 +2,7 @@
 
 Prompts are LEFT padded (`attention_mask` 0 at the start of a row), so every row's last prompt token sits at index
 T-1 and the new tokens of all rows are written to the same cache slots. Positions continue with the rope delta
-(qwen3vl_spec §3): the n-th new token of row b gets `len_b + n + delta_b` on all three M-RoPE axes, where `len_b` is
+(docs/qwen3vl.md): the n-th new token of row b gets `len_b + n + delta_b` on all three M-RoPE axes, where `len_b` is
 the row's number of real prompt tokens. DeepStack and the vision towers run only in the prefill.
 
 Sampling follows HF's processor order: temperature, then top-k, then top-p (nucleus; a token is kept while the
@@ -20,6 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from sp_jax import sharding
 from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel
@@ -145,9 +146,11 @@ def generate(
     eos_ids: tuple[int, ...],
     pad_id: int,
     sampling: SamplingConfig = SamplingConfig(),
+    mesh: jax.sharding.Mesh | None = None,
 ) -> tuple[Array, Array]:
     """Prefill a left-padded prompt batch and decode up to `max_new_tokens`; jit with the keyword args static
-    (`generate_jit`).
+    (`generate_jit`). With `mesh`, traced under it and the logical-axis rules (the models' activation constraints
+    act).
 
     Args:
       params: the model parameters (plain tree).
@@ -159,6 +162,21 @@ def generate(
     Returns:
       (new tokens [B, max_new_tokens] int32, number of columns filled []), as `decode_loop`.
     """
+    with sharding.logical_rules(mesh):
+        return _generate(params, batch, rope_deltas, rng, config, max_new_tokens, eos_ids, pad_id, sampling)
+
+
+def _generate(
+    params: dict[str, Any],
+    batch: Batch,
+    rope_deltas: Array,
+    rng: Array,
+    config: ModelConfig,
+    max_new_tokens: int,
+    eos_ids: tuple[int, ...],
+    pad_id: int,
+    sampling: SamplingConfig,
+) -> tuple[Array, Array]:
     model = SpatialPointModel(config)
     b, t = batch.input_ids.shape
     # The last new token is never fed back, so the cache needs T + max_new_tokens - 1 slots.
@@ -183,4 +201,4 @@ def generate(
     )
 
 
-generate_jit = jax.jit(generate, static_argnames=("config", "max_new_tokens", "eos_ids", "pad_id", "sampling"))
+generate_jit = jax.jit(generate, static_argnames=("config", "max_new_tokens", "eos_ids", "pad_id", "sampling", "mesh"))
