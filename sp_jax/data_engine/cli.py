@@ -2,8 +2,8 @@
 
     sp-jax data synth --out DIR --scenes N [--size H,W] [--seed S] [--bench-scenes M] [--beam]
     sp-jax data build --source detections --input DET.json --out DIR [--seed S] [--beam]
-    sp-jax data build --source roboafford-json --input DATA.json --depth DIR --intrinsics FILE
-                      [--depth-scale-mm X] [--coords abs|norm] --out DIR [--beam]
+    sp-jax data build --source roboafford-json --input DATA.json (--depth DIR | --depth-model DIR)
+                      --intrinsics FILE [--depth-scale-mm X] [--coords abs|norm] --out DIR [--beam]
 
 Output: `DIR/tfds/spatialpoint/1.0.0/` (read with `input_pipeline.tfds_builder.RecordSource`), `DIR/bench.jsonl` with
 `DIR/{images,depth,masks}/` (synth: the bench scenes; detections: every air query), and `DIR/build_report.json`.
@@ -26,6 +26,7 @@ from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.data_engine import detections, lifting, samples
 from sp_jax.data_engine import report as rep
 from sp_jax.data_engine.frames import QA, Frame
+from sp_jax.depth_estimation import DepthEstimator
 from sp_jax.errors import UserError
 from sp_jax.input_pipeline import tfds_builder
 
@@ -57,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
     build.add_argument("--out", required=True, type=Path)
     build.add_argument("--seed", type=int, default=0)
     build.add_argument("--depth", type=Path, help="roboafford-json: folder of depth PNGs named like the images")
+    build.add_argument(
+        "--depth-model", type=Path, help="roboafford-json without depth maps: a metric depth-estimation model folder"
+    )
     build.add_argument("--depth-scale-mm", type=float, default=1.0, help="millimetres per depth PNG unit")
     build.add_argument("--intrinsics", type=Path, help="roboafford-json: JSON with fx, fy, cx, cy")
     build.add_argument("--coords", choices=("abs", "norm"), default="abs", help="pixel or 0..1 point coordinates")
@@ -147,10 +151,14 @@ def build(args: argparse.Namespace, out: Path) -> rep.BuildReport:
             pairs += [(frame, qa) for qa in qas]
         report.kept["queries"] = len(pairs)
     else:
-        if args.depth is None or args.intrinsics is None:
-            raise UserError("--source roboafford-json needs --depth DIR and --intrinsics FILE")
+        if (args.depth is None) == (args.depth_model is None) or args.intrinsics is None:
+            raise UserError(
+                "--source roboafford-json needs --intrinsics FILE and one of --depth DIR (depth PNGs named like the "
+                "images) or --depth-model DIR (a metric depth-estimation model, for RGB-only sources)"
+            )
+        estimate = DepthEstimator(args.depth_model) if args.depth_model is not None else None
         for frame, qa in lifting.read_records(
-            args.input, args.depth, args.intrinsics, report, args.depth_scale_mm, args.coords
+            args.input, args.depth, args.intrinsics, report, args.depth_scale_mm, args.coords, estimate
         ):
             pairs += [(frame, q) for q in _without_special_tokens(frame, [qa], special, str(args.input), report)]
         report.kept["queries"] = len(pairs)
@@ -164,7 +172,9 @@ def build(args: argparse.Namespace, out: Path) -> rep.BuildReport:
 
 def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
-    inputs = [] if args.command == "synth" else [p for p in (args.input, args.depth, args.intrinsics) if p]
+    inputs = (
+        [] if args.command == "synth" else [p for p in (args.input, args.depth, args.depth_model, args.intrinsics) if p]
+    )
     files.check_output_folder(args.out, "--out", "sp-jax data output", is_data_output, args.overwrite, inputs)
     if args.command == "synth":
         _bench_scenes(args)  # before the output folder is touched

@@ -1,4 +1,4 @@
-"""Training FLOPs (qwen3vl_spec §7.4) for MFU, the device peak FLOP/s, per-group gradient / update norms, the metrics
+"""Training FLOPs (docs/qwen3vl.md) for MFU, the device peak FLOP/s, per-group gradient / update norms, the metrics
 writer (JSONL + TensorBoard)."""
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def group_norms(prefix: str, tree: Any) -> dict[str, jax.Array]:
 
 
 def vision_forward_flops(v: VisionConfig, patches: int) -> float:
-    """Forward FLOPs of one tower on one image of `patches` patches (spec §7.4; attention within the image)."""
+    """Forward FLOPs of one tower on one image of `patches` patches (docs/qwen3vl.md; attention within the image)."""
     d, merged = v.hidden_size, 4 * v.hidden_size
     per_patch = 2 * (v.depth * (4 * d * d + 2 * d * v.intermediate_size) + v.patch_dim * d)
     per_patch += 2 * (1 + len(v.deepstack_visual_indexes)) * (merged * merged + merged * v.out_hidden_size) / 4
@@ -63,7 +63,7 @@ def vision_forward_flops(v: VisionConfig, patches: int) -> float:
 
 
 def text_forward_flops(cfg: ModelConfig, tokens_per_sample: int, head_positions: float) -> dict[str, float]:
-    """Forward FLOPs of the decoder on one sample (spec §7.4): matmuls over `tokens_per_sample`, causal attention
+    """Forward FLOPs of the decoder on one sample (docs/qwen3vl.md): matmuls over `tokens_per_sample`, causal attention
     (S/2 keys on average) and the LM head at `head_positions` positions."""
     t = cfg.text
     nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size

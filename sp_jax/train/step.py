@@ -79,12 +79,18 @@ def make_train_step(
     """`train_step(state, batch) -> (state, metrics)`, jitted with the layout's shardings, donating `state`.
 
     `batch_shardings`: of the `[A, ...]` stack (`sharding.batch_shardings(stack, mesh, stacked=True)`).
-    `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time).
+    `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time). The step
+    is traced under the mesh and the logical-axis rules (`sharding.logical_rules`), so the models' activation
+    constraints act.
     """
     opt, shardings = layout.opt, layout.shardings
     grads_fn = accumulated_grads(fns, opt.trainable, sharding.batch_shard_count(layout.mesh), logits_chunk)
 
     def step(state: TrainState, batch: Batch):
+        with sharding.logical_rules(layout.mesh):
+            return update(state, batch)
+
+    def update(state: TrainState, batch: Batch):
         grads, metrics = grads_fn(state.params, batch)
         updates, opt_state = opt.tx.update(grads, state.opt_state, state.params)
         # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
