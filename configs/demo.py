@@ -23,5 +23,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Step counts, not epochs: the demo's budget is wall time (about 1 s per step of 8 on 2 cores) whatever --scenes is.
     c.stage1.update(num_steps=40)
     c.stage2.update(num_steps=700)
-    c.train.update(batch_size=8, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=0)
+    # eval_every: the demo's held-out learning curves (answer CE own / other image, token accuracy, feature rms).
+    c.train.update(batch_size=8, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=50)
     return common.apply_variants(c, arg)
