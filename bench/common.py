@@ -1,5 +1,5 @@
 """Shared bench helpers: the load gate, the roofline (measured matmul peak + memory read bandwidth, per-phase
-floors), threads, machine info, timing, the spec §8.3 baseline config, the HF twin with identical weights,
+floors), threads, machine info, timing, the small baseline config, the HF twin with identical weights,
 SpatialPoint-shaped batches, and the one-JSON-object output.
 
 Every bench prints exactly one JSON object on stdout (progress goes to stderr). Timings are the median of several runs
@@ -307,7 +307,7 @@ def emit(result: dict[str, Any]) -> None:
 
 
 def baseline_config(tiny: bool = False):
-    """The spec §8.3 small baseline (100.0M parameters, RGB-only Qwen3-VL, tied) or, `tiny`, a microscopic one.
+    """The small baseline (docs/performance.md; 100.0M parameters, RGB-only, tied) or, `tiny`, a microscopic one.
 
     Scan over layers (the project default), no remat, f32 compute and parameters.
     """

@@ -2,7 +2,7 @@
 `while_loop` decode of `sp_jax.generate`) vs HF transformers `generate` with its KV cache, same weights, same prompts,
 batch 1, 4 and 16 (an evaluation-sized batch). Prints one JSON object `{"batch_1": {...}, "batch_4": {...}, ...}`.
 
-    python bench/decode.py          # spec §8.3 small baseline, one 224x224 image + 33-token instruction (T=92)
+    python bench/decode.py          # small baseline (docs/performance.md): 224x224 image + 33-token instruction
     python bench/decode.py --tiny --allow-busy   # microscopic smoke run
 
 Refuses to run when the 1-minute load at start is above 1 (`--allow-busy` runs anyway and flags the JSON busy).

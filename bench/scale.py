@@ -17,7 +17,7 @@ state), and `jit(...).lower(...).compile()` gives XLA's `memory_analysis` per de
   activation memory the remat policy trades against recomputation;
 - `peak_bytes` = arguments + temporaries + outputs not aliased to a donated argument: what the device must hold.
 
-FLOPs per step are counted (qwen3vl_spec §7.4, `sp_jax.train.metrics.train_flops_per_step`, LM head at
+FLOPs per step are counted (docs/qwen3vl.md, `sp_jax.train.metrics.train_flops_per_step`, LM head at
 `max_answer_tokens` per sample, an upper bound), not taken from XLA's cost analysis, which counts a while-loop body
 once (the chunked loss is a while loop); XLA's per-device figure is reported beside it as `xla_flops_per_device`.
 Memory depends on the mesh and remat policy, FLOPs only on the model and batch (remat adds recomputation on top:

@@ -32,12 +32,26 @@ def model_input(q: Query, with_answer: bool = False) -> Request:
     return Request(bench_lib.load_image(q), depth, q.question, q.intrinsics, q.answer if with_answer else None)
 
 
+def missing_depth_message(q: Query, depth_input: str) -> str:
+    """What to do when a depth model meets a query without depth (RoboAfford-Eval ships none)."""
+    return (
+        f"{q.where}: query {q.id!r} has no depth map, and this model reads depth (depth.input = {depth_input!r}). "
+        "Give the bench depth: a 'depth' field per line (16-bit PNG in mm), e.g. `sp-jax bench roboafford --src SRC "
+        "--out DIR --depth DEPTH_DIR` (DEPTH_DIR/<image stem>.png, mm) or `--depth-model MODEL_DIR` (a metric "
+        "depth-estimation model, e.g. Depth-Anything-V2-Metric); or evaluate an RGB-only model"
+    )
+
+
 def sampler_generate_fn(sampler: Sampler, sampling: SamplingConfig, max_new_tokens: int, seed: int = 0) -> GenerateFn:
     """A GenerateFn over `sampler`: each call is one left-padded batch of the queries' requests, decoded with the
     model's tokenizer (special tokens skipped); a fresh sampling key per call, reproducible from `seed`."""
     key = [jax.random.key(seed)]
 
     def generate(queries: Sequence[Query]) -> list[str]:
+        if sampler.config.depth.enabled:
+            for q in queries:
+                if q.model_depth is None:
+                    raise bench_lib.BenchError(missing_depth_message(q, sampler.config.depth.input))
         key[0], sub = jax.random.split(key[0])
         batch = sampler.batch([model_input(q) for q in queries])
         return sampler.decode(sampler.generate(batch, max_new_tokens, sampling, sub))
@@ -99,8 +113,9 @@ def periodic_eval_hook(
 ) -> Callable[[int, Any], dict[str, float]]:
     """The trainer's periodic evaluation (`train(..., hooks=[...])`): generation on `config.train.eval_bench` with
     the current parameters (paper sampling), scored; predictions and reports go to `workdir/eval/step_N/`, the
-    numeric metrics to metrics.jsonl as `eval/...`."""
-    processor = Processor(model_config)
+    numeric metrics to metrics.jsonl as `eval/...`. The images are preprocessed as training does
+    (`ProcessorConfig.for_training`, which the exported model folder records)."""
+    processor = Processor(model_config, ProcessorConfig.for_training(config.data))
 
     def flatten(prefix: str, tree: Any) -> dict[str, float]:
         if isinstance(tree, dict):

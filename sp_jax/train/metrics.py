@@ -1,8 +1,10 @@
-"""Training FLOPs (qwen3vl_spec §7.4) for MFU, the device peak FLOP/s, the metrics writer (JSONL + TensorBoard)."""
+"""Training FLOPs (docs/qwen3vl.md) for MFU, the device peak FLOP/s, per-group gradient / update norms, the metrics
+writer (JSONL + TensorBoard)."""
 
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 from typing import Any
@@ -12,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sp_jax.models.config import ModelConfig, VisionConfig
+from sp_jax.train.optim import path_str
 
 # Dense bf16 peak per chip (vendor data sheets); used when the config gives no `train.peak_flops`.
 PEAK_FLOPS: dict[str, float] = {
@@ -26,8 +29,32 @@ PEAK_FLOPS: dict[str, float] = {
 }
 
 
+# Diagnostic parameter groups (first match wins): where the gradient goes and how far each step moves each part.
+NORM_GROUPS: tuple[tuple[str, str], ...] = (
+    ("rgb_tower", r"visual/(patch_embed|pos_embed|blocks)/.*"),
+    ("rgb_merger", r"visual/merger/.*"),
+    ("rgb_deepstack", r"visual/deepstack_mergers/.*"),
+    ("depth_tower", r"depth_visual/(patch_embed|pos_embed|blocks)/.*"),
+    ("depth_merger", r"depth_visual/merger/.*"),
+    ("depth_deepstack", r"depth_visual/deepstack_mergers/.*"),
+    ("embedding", r"language_model/embed_tokens/.*"),
+    ("lm_head", r"lm_head/.*"),
+    ("lm_layers", r"language_model/.*"),
+)
+
+
+def group_norms(prefix: str, tree: Any) -> dict[str, jax.Array]:
+    """`{prefix/group: L2 norm}` over the `NORM_GROUPS` a tree of parameter shape holds (traceable)."""
+    squares: dict[str, list[jax.Array]] = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        name = path_str(path)
+        group = next((g for g, regex in NORM_GROUPS if re.fullmatch(regex, name)), "other")
+        squares.setdefault(group, []).append(jnp.sum(jnp.square(leaf.astype(jnp.float32))))
+    return {f"{prefix}/{g}": jnp.sqrt(sum(parts)) for g, parts in squares.items()}
+
+
 def vision_forward_flops(v: VisionConfig, patches: int) -> float:
-    """Forward FLOPs of one tower on one image of `patches` patches (spec §7.4; attention within the image)."""
+    """Forward FLOPs of one tower on one image of `patches` patches (docs/qwen3vl.md; attention within the image)."""
     d, merged = v.hidden_size, 4 * v.hidden_size
     per_patch = 2 * (v.depth * (4 * d * d + 2 * d * v.intermediate_size) + v.patch_dim * d)
     per_patch += 2 * (1 + len(v.deepstack_visual_indexes)) * (merged * merged + merged * v.out_hidden_size) / 4
@@ -36,7 +63,7 @@ def vision_forward_flops(v: VisionConfig, patches: int) -> float:
 
 
 def text_forward_flops(cfg: ModelConfig, tokens_per_sample: int, head_positions: float) -> dict[str, float]:
-    """Forward FLOPs of the decoder on one sample (spec §7.4): matmuls over `tokens_per_sample`, causal attention
+    """Forward FLOPs of the decoder on one sample (docs/qwen3vl.md): matmuls over `tokens_per_sample`, causal attention
     (S/2 keys on average) and the LM head at `head_positions` positions."""
     t = cfg.text
     nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
