@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
+from test_predict import random_params, real_token_config
 
 from sp_jax import cli, points
 from sp_jax.eval import bench, report
@@ -119,6 +120,20 @@ def test_draw_query_marks_points(bench_file, tmp_path):
     r = max(5.0, 0.015 * 384)
     assert tuple(image[round(y - r), round(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
     assert image.shape[1] == 384 and image.shape[0] > 288  # 60 px * 4.8 + the instruction
+
+
+def test_batched_left_padded_generation_equals_one_query_at_a_time(bench_file):
+    """Greedy answers of a tiny random Qwen3-VL: the bench's 4 queries in one left-padded batch (prompts of two
+    lengths) equal 4 one-query calls. Padding that leaked into attention, positions or the decode would differ.
+    (RGB-only: the bench gives no model depth; the depth segment is batched by the same collate.)"""
+    config = real_token_config()
+    sampler = Sampler(config, random_params(config), Processor(config, ProcessorConfig((32, 32))))
+    fn = run_lib.sampler_generate_fn(sampler, SamplingConfig(do_sample=False), 8)
+    queries = bench.load_bench(bench_file)
+    assert len({len(q.question) for q in queries}) == 2
+    batched = fn(queries)
+    assert batched == [fn([q])[0] for q in queries]
+    assert batched[0] != batched[2], batched  # the answers depend on the prompt
 
 
 @pytest.mark.slow
