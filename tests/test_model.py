@@ -151,7 +151,7 @@ def test_logits_match_hf_at_default_precision(references):
         ours = forward_logits(config, params, batch)
     with torch.no_grad():
         ref = hf(**hf_kwargs).logits.numpy()
-    real = batch["attention_mask"].astype(bool)
+    real = batch.attention_mask.astype(bool)
     scale = np.abs(ref[real]).max()
     backend = jax.default_backend()
     assert np.abs(ours[real] - ref[real]).max() < DEFAULT_PRECISION_TOLERANCE[backend] * max(scale, 1.0)
