@@ -59,9 +59,14 @@ def base_config() -> ml_collections.ConfigDict:
         {
             "path": "",  # data set folder (TFDS ArrayRecord, written by `sp-jax data`)
             "split": "train",
-            "seq_len": 512,  # static token length per sample; longer samples are an error, never truncated
+            "seq_len": 512,  # static token length per row; a longer sample is an error, never truncated
             "max_answer_tokens": 64,  # longest answer a sample may supervise (and eval may generate), in tokens
-            "image_size": 256,
+            "image_size": 256,  # fixed square side in pixels; 0 = native resolution (Qwen's smart-resize)
+            "min_pixels": 65536,  # native resolution: image area bounds (the Qwen3-VL-4B preprocessor's)
+            "max_pixels": 16777216,
+            "packing": False,  # several whole samples per row of seq_len tokens (docs/architecture.md)
+            "patches_per_row": 0,  # packing: patch budget of each row, per tower (a multiple of merge_size²)
+            "packing_bins": 0,  # packing: open rows first fit picks from (0 = 4 x the micro-batch)
             "shuffle_seed": 0,
             "num_workers": 0,
         }
@@ -86,7 +91,7 @@ def base_config() -> ml_collections.ConfigDict:
         {
             "stage": 1,
             "init_from": "",  # stage 2: a stage-1 workdir; only its parameters are taken (fresh optimiser)
-            "batch_size": 8,  # global, per optimiser step (micro-batch x grad_accum)
+            "batch_size": 8,  # global rows per optimiser step (micro-batch x grad_accum); packed rows hold several
             "grad_accum": 1,
             "logits_chunk": 64,  # LM-head rows computed at once per batch shard (memory: chunk x vocab floats)
             "seed": 0,

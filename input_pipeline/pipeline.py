@@ -19,21 +19,32 @@ from typing import Any
 import grain
 import ml_collections
 
+from sp_jax.input_pipeline import packing, tfds_builder
 from sp_jax.input_pipeline import processor as processor_lib
-from sp_jax.input_pipeline import tfds_builder
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 
 class ProcessRecord(grain.transforms.Map):
-    """Decoded record (tfds_builder.decode_record's dict) → processor example; errors name the record."""
+    """Decoded record (tfds_builder.decode_record's dict) → processor example; errors name the record.
 
-    def __init__(self, processor: processor_lib.Processor):
-        self.processor = processor
+    `max_patches`: the patch budget one image may fill (a packed row's); a larger image is an error, never cropped.
+    """
+
+    def __init__(self, processor: processor_lib.Processor, max_patches: int | None = None):
+        self.processor, self.max_patches = processor, max_patches
 
     def map(self, record: dict[str, Any]) -> dict[str, Any]:
         depth = record["depth_mm"] if self.processor.depth_enabled else None
         try:
-            return self.processor(record["rgb"], depth, record["question"], record["answer"], record["intrinsics"])
+            example = self.processor(record["rgb"], depth, record["question"], record["answer"], record["intrinsics"])
+            patches = len(example["rgb"]["pixel_values"])
+            if self.max_patches is not None and patches > self.max_patches:
+                grid = example["rgb"]["grid_thw"][0].tolist()
+                raise ValueError(
+                    f"rgb: the image is {patches} patches (grid {grid}), over the row's patch budget "
+                    f"data.patches_per_row = {self.max_patches}"
+                )
+            return example
         except ValueError as e:
             raise tfds_builder.RecordError(f"record {record['id']!r} (index {record['index']}): {e}") from e
 
@@ -55,6 +66,24 @@ class Collate:
         )
 
 
+def _records(
+    source: Sequence[dict[str, Any]],
+    batch_size: int,
+    seed: int,
+    shard_index: int,
+    shard_count: int,
+    num_epochs: int | None,
+) -> grain.MapDataset:
+    """This process's shard of `source`, shuffled (reshuffled every epoch) and repeated."""
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"shard_index {shard_index} outside [0, shard_count={shard_count})")
+    if len(source) < shard_count:
+        raise ValueError(f"source: {len(source)} records cannot be sharded over {shard_count} processes")
+    if batch_size <= 0:
+        raise ValueError(f"batch_size = {batch_size}; expected > 0")
+    return grain.MapDataset.source(source)[shard_index::shard_count].shuffle(seed=seed).repeat(num_epochs)
+
+
 def make_dataset(
     source: Sequence[dict[str, Any]],
     processor: processor_lib.Processor,
@@ -73,20 +102,62 @@ def make_dataset(
     so that every batch has the same number of patches.
     """
     if processor.config.image_size is None:
-        raise ValueError("processor.config.image_size: the pipeline needs a fixed image size for static batch shapes")
-    if not 0 <= shard_index < shard_count:
-        raise ValueError(f"shard_index {shard_index} outside [0, shard_count={shard_count})")
-    if len(source) < shard_count:
-        raise ValueError(f"source: {len(source)} records cannot be sharded over {shard_count} processes")
-    if batch_size <= 0:
-        raise ValueError(f"batch_size = {batch_size}; expected > 0")
+        raise ValueError(
+            "processor.config.image_size: unpacked batches need a fixed image size for static shapes "
+            "(native resolution needs data.packing)"
+        )
+    ds = _records(source, batch_size, seed, shard_index, shard_count, num_epochs)
     vision = processor.model_config.vision
     h, w = processor.config.image_size
     patches = (h // vision.patch_size) * (w // vision.patch_size)
-    ds = grain.MapDataset.source(source)[shard_index::shard_count].shuffle(seed=seed).repeat(num_epochs)
     ds = ds.map(ProcessRecord(processor))
     collate = Collate(vision, seq_len, batch_size * patches, processor.pad_id)
     return ds.batch(batch_size, drop_remainder=True, batch_fn=collate)
+
+
+def make_packed_dataset(
+    source: Sequence[dict[str, Any]],
+    processor: processor_lib.Processor,
+    *,
+    batch_size: int,
+    seq_len: int,
+    patches_per_row: int,
+    seed: int,
+    num_bins: int | None = None,
+    shard_index: int = 0,
+    shard_count: int = 1,
+    num_epochs: int | None = None,
+) -> grain.IterDataset:
+    """Packed batches of this shard of `source` (`input_pipeline.packing`): `batch_size` rows of `seq_len` tokens
+    and `patches_per_row` patches per tower, each row holding as many whole samples as fit (first fit over
+    `num_bins` open rows, default 4·batch_size). Images may have any size (smart-resize), so records are processed
+    in their own shapes; shuffling and sharding are those of `make_dataset`.
+    """
+    vision = processor.model_config.vision
+    if patches_per_row <= 0 or patches_per_row % vision.merge_unit:
+        raise ValueError(f"patches_per_row = {patches_per_row}: must be a positive multiple of {vision.merge_unit}")
+    ds = _records(source, batch_size, seed, shard_index, shard_count, num_epochs)
+    ds = ds.map(ProcessRecord(processor, max_patches=patches_per_row)).to_iter_dataset()
+    ds = packing.pack(
+        ds,
+        seq_len=seq_len,
+        patches_per_row=patches_per_row,
+        num_bins=num_bins or 4 * batch_size,
+        pad_token_id=processor.pad_id,
+        depth=processor.depth_enabled,
+    )
+    return ds.batch(batch_size, drop_remainder=True, batch_fn=packing.PackedCollate(vision, patches_per_row))
+
+
+def processor_config(data_config: ml_collections.ConfigDict) -> processor_lib.ProcessorConfig:
+    """The preprocessing `config.data` trains with: a fixed `image_size` (int or (H, W)), or 0 = native resolution
+    (Qwen's smart-resize between `min_pixels` and `max_pixels`); `max_length` = `seq_len`."""
+    size = data_config.image_size
+    if not size:
+        bounds = {k: data_config[k] for k in ("min_pixels", "max_pixels") if k in data_config}
+        return processor_lib.ProcessorConfig(image_size=None, max_length=data_config.seq_len, **bounds)
+    size = (size, size) if isinstance(size, int) else tuple(size)
+    return processor_lib.ProcessorConfig(image_size=size, max_length=data_config.seq_len)
 
 
 def make_iterator(
@@ -101,29 +172,34 @@ def make_iterator(
 ) -> tuple[grain.DatasetIterator, int]:
     """The training iterator for `config.data` and the number of records in the split (all shards).
 
-    data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W)), `num_workers`,
-      `shuffle_seed` (used unless `seed` is given).
-    batch_size: per process. Shards default to `grain.sharding.ShardByJaxProcess()`.
+    data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W); 0 = native
+      resolution, `min_pixels` / `max_pixels`), `num_workers`, `shuffle_seed` (used unless `seed` is given);
+      `packing` (bool) with `patches_per_row` and `packing_bins` (0 = 4·batch_size) for packed batches.
+    batch_size: per process (rows, when packing). Shards default to `grain.sharding.ShardByJaxProcess()`.
     The iterator yields batch dicts (docs/architecture.md) and has `get_state()` / `set_state(state)`.
     """
-    size = data_config.image_size
-    size = (size, size) if isinstance(size, int) else tuple(size)
-    processor = processor_lib.Processor(
-        model_config, processor_lib.ProcessorConfig(image_size=size, max_length=data_config.seq_len), tokenizer
-    )
+    processor = processor_lib.Processor(model_config, processor_config(data_config), tokenizer)
     source = tfds_builder.RecordSource(data_config.path, data_config.split)
     if shard_index is None or shard_count is None:
         shard = grain.sharding.ShardByJaxProcess()
         shard_index, shard_count = shard.shard_index, shard.shard_count
-    ds = make_dataset(
-        source,
-        processor,
+    kwargs = dict(
         batch_size=batch_size,
         seq_len=data_config.seq_len,
         seed=data_config.shuffle_seed if seed is None else seed,
         shard_index=shard_index,
         shard_count=shard_count,
-    ).to_iter_dataset()
+    )
+    if data_config.get("packing", False):
+        ds = make_packed_dataset(
+            source,
+            processor,
+            patches_per_row=data_config.patches_per_row,
+            num_bins=data_config.get("packing_bins", 0),
+            **kwargs,
+        )
+    else:
+        ds = make_dataset(source, processor, **kwargs).to_iter_dataset()
     if data_config.num_workers > 0:
         ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=data_config.num_workers))
     return iter(ds), len(source)

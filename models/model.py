@@ -13,9 +13,10 @@ Functional API, every method a pure function of `(params, inputs)`:
 `batch` follows docs/architecture.md: `input_ids` [B, T], `attention_mask` [B, T] (segment ids; 0 = padding),
 `positions` [3, B, T] (from `input_pipeline.positions.rope_index`) and, when the batch has images, `rgb` (the dict of
 `models.vision_layout.vision_inputs`, with `pixel_values`). The vision tower's merged tokens replace the
-`<|image_pad|>` rows in flattened (B, T) order; padded patches (segment 0) give padded merged tokens at the end,
-which are dropped. DeepStack features are added to the outputs of the first K decoder layers at the same rows, at
-prefill only (`decode_step` never sees images). Prefill expects left padding (the last column is a real token of
+`<|image_pad|>` rows in flattened (B, T) order; padded patches (segment 0) give padded merged tokens, which are
+dropped (at the end of the patch list, or at the end of each row's patch budget in packed batches). DeepStack
+features are added to the outputs of the first K decoder layers at the same rows, at prefill only (`decode_step`
+never sees images). Prefill expects left padding (the last column is a real token of
 every row); the decode position of the n-th real token (0-based) is `n + rope_delta` on all three axes.
 
 SpatialPoint (`depth.input != "none"`): `batch["depth"]` is the same kind of dict for the encoded depth images (the
@@ -50,6 +51,18 @@ def placeholder_rows(input_ids: Array, token_id: int, count: int) -> Array:
     """Flattened (B*T) rows of the first `count` `token_id` tokens, in order; missing ones point past the end (B*T)."""
     flat = input_ids.reshape(-1) == token_id
     return jnp.nonzero(flat, size=count, fill_value=flat.shape[0])[0].astype(jnp.int32)
+
+
+def merged_token_rows(input_ids: Array, token_id: int, segment_ids: Array, merge_unit: int) -> Array:
+    """Flattened (B*T) row of each merged vision token `[M]`: the k-th real one goes to the k-th `token_id` token,
+    padded ones (patch segment 0) past the end (B*T, dropped by the scatter).
+
+    `segment_ids` `[N]` or `[R, P]` (per-row patch budgets put padding between rows, not only at the end).
+    """
+    real = segment_ids.reshape(-1)[::merge_unit] != 0  # [M]
+    rows = placeholder_rows(input_ids, token_id, real.shape[0])
+    rank = jnp.cumsum(real) - 1
+    return jnp.where(real, rows[jnp.maximum(rank, 0)], input_ids.size).astype(jnp.int32)
 
 
 def _merged_tokens(images: dict[str, Any] | None, config: ModelConfig) -> int:
@@ -203,7 +216,7 @@ class SpatialPointModel(nn.Module):
             if key not in batch:
                 continue
             merged, deepstack = tower(batch[key])  # [M, D], [K, M, D]
-            rows = placeholder_rows(ids, token_id, merged.shape[0])
+            rows = merged_token_rows(ids, token_id, batch[key]["segment_ids"], cfg.vision.merge_unit)
             flat = flat.at[rows].set(merged.astype(flat.dtype), mode="drop")
             if adds_deepstack:
                 stack_rows.append(rows)

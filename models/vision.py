@@ -52,7 +52,10 @@ class _Attention(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> jax.Array:
-        """x `[N, D]`, cos/sin `[N, dv]` float32, mask `[1, 1, N, N]` bool → `[N, D]`."""
+        """x `[N, D]`, cos/sin `[N, dv]` float32, mask `[R, 1, N/R, N/R]` bool → `[N, D]`.
+
+        The N patches are R rows of N/R (R = 1: the whole batch); attention never crosses a row.
+        """
         c = self.config
         qkv = layers.Einsum(
             "ND,DCnh->NCnh",
@@ -67,7 +70,8 @@ class _Attention(nn.Module):
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
         q = layers.apply_rope(q, cos[:, None], sin[:, None]).astype(self.dtype)
         k = layers.apply_rope(k, cos[:, None], sin[:, None]).astype(self.dtype)
-        out = layers.attention(q[None], k[None], v[None], mask)[0]  # [N, nv, dv]
+        rows = lambda a: a.reshape(mask.shape[0], -1, *a.shape[1:])  # [R, N/R, nv, dv]
+        out = layers.attention(rows(q), rows(k), rows(v), mask).reshape(q.shape)  # [N, nv, dv]
         return layers.Einsum(
             "Nnh,nhD->ND",
             (c.num_heads, c.head_dim, c.hidden_size),
@@ -251,15 +255,19 @@ class VisionTower(nn.Module):
 
     def hidden_states(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
         """→ (last block output `[N, D]`, outputs of blocks `deepstack_visual_indexes` `[K, N, D]`)."""
-        pixels = inputs["pixel_values"]  # [N, C*Tp*p*p]
-        if pixels.ndim != 2 or pixels.shape[1] != self.config.vision.patch_dim:
-            raise ValueError(f"pixel_values: shape {pixels.shape}, expected [N, {self.config.vision.patch_dim}]")
-        x = self.patch_embed(pixels.astype(self._dtype))  # [N, D]
-        taps = self.pos_embed(inputs["pos_embed_index"])  # [N, 4, D] float32
-        pos = jnp.einsum("ntd,nt->nd", taps, inputs["pos_embed_weight"].astype(jnp.float32))
+        segments = inputs["segment_ids"]
+        segments = segments[None] if segments.ndim == 1 else segments  # [R, N/R]; one row unless packed per row
+        lead = inputs["segment_ids"].ndim
+        flat = lambda a: a.reshape(-1, *a.shape[lead:])  # [R, P, ...] -> [R·P, ...]
+        pixels = inputs["pixel_values"]  # [N, C*Tp*p*p] or [R, P, C*Tp*p*p]
+        want = (*inputs["segment_ids"].shape, self.config.vision.patch_dim)
+        if pixels.shape != want:
+            raise ValueError(f"pixel_values: shape {pixels.shape}, expected {want}")
+        x = self.patch_embed(flat(pixels).astype(self._dtype))  # [N, D]
+        taps = self.pos_embed(flat(inputs["pos_embed_index"]))  # [N, 4, D] float32
+        pos = jnp.einsum("ntd,nt->nd", taps, flat(inputs["pos_embed_weight"]).astype(jnp.float32))
         x = nn.with_logical_constraint(x + pos.astype(self._dtype), ("vit_tokens", "act_embed"))
-        cos, sin = self._rope(inputs["positions"])
-        segments = inputs["segment_ids"][None]  # [1, N]
+        cos, sin = self._rope(flat(inputs["positions"]))
         return self._run_blocks(x, cos, sin, layers.segment_mask(segments, segments))
 
     def __call__(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:

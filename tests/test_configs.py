@@ -22,7 +22,9 @@ def test_paper_recipe():
     assert cfg.replace(depth={"input": "none"}, runtime=ModelConfig().runtime) == ModelConfig()  # Qwen3-VL-4B-Instruct
     assert (cfg.runtime.dtype, cfg.runtime.param_dtype, cfg.runtime.remat_policy) == ("bfloat16", "float32", "full")
     devices = c.mesh.data * c.mesh.fsdp * c.mesh.tensor
-    assert (devices, c.train.batch_size // c.train.grad_accum // devices, c.train.grad_accum) == (8, 4, 2)
+    # Native resolution, packed: one 4096-token row (~4-6 samples) per device per micro-batch, accumulation 2.
+    assert (devices, c.train.batch_size // c.train.grad_accum // devices, c.train.grad_accum) == (8, 1, 2)
+    assert (c.data.packing, c.data.image_size, c.data.seq_len, c.data.patches_per_row) == (True, 0, 4096, 7168)
     assert c.stage2.epochs == 1.0 and c.stage1.groups == common.STAGE1_DUAL and c.stage2.groups == common.STAGE2
     assert dict(c.stage1.groups)["depth_visual/.*"]["lr_mult"] == 10.0
     assert spatialpoint_4b.get_config("shared").stage1.groups == common.STAGE1_SHARED
@@ -55,7 +57,7 @@ def test_flops_match_the_spec_numbers():
     # qwen3vl_spec §7.4: 4B LM matmuls 8.045 GFLOP/token incl. lm_head, 589,824 FLOPs per context key; vision
     # 661.7 MFLOP/patch + 98,304 per patch of the image.
     cfg = ModelConfig()
-    per_token = metrics.train_flops_per_step(cfg.replace(depth={"input": "none"}), 1, 1, 1, 0) / 3
+    per_token = metrics.train_flops_per_step(cfg.replace(depth={"input": "none"}), 1, 1, 1, []) / 3
     assert per_token == pytest.approx(8.045e9 + 589_824 / 2, rel=1e-3)
     v = metrics.vision_forward_flops(cfg.vision, 1024)
     assert v / 1024 == pytest.approx(661.7e6 + 98_304 * 1024, rel=1e-3)

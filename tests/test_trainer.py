@@ -103,7 +103,8 @@ def test_metrics_files_and_resume_from_workdir(data_path, tmp_path):
     result = trainer.train(c, tmp_path, model=tiny())
     rows = read_jsonl(tmp_path / "metrics.jsonl")
     assert sorted(rows) == [1, 2, 3]
-    for key in ("loss", "token_accuracy", "grad_norm", "lr", "step_time", "tokens_per_s", "mfu", "batch_crc32"):
+    keys = ("loss", "token_accuracy", "grad_norm", "lr", "step_time", "tokens_per_s", "mfu", "batch_crc32")
+    for key in (*keys, "token_utilisation", "patch_utilisation"):
         assert key in rows[3], key
     assert [rows[s]["loss"] for s in (1, 2, 3)] == [h["loss"] for h in result.history]  # full float precision
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))

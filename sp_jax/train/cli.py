@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import importlib.util
 import sys
 from collections.abc import Sequence
@@ -101,5 +102,10 @@ def export_model(config: ml_collections.ConfigDict, params: Any, path: Path) -> 
     from sp_jax import tokenizer  # noqa: PLC0415
     from sp_jax.configs.common import model_config_from  # noqa: PLC0415
     from sp_jax.hf.checkpoint import save_sp_jax_folder  # noqa: PLC0415
+    from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
 
-    return save_sp_jax_folder(model_config_from(config), params, path, write_extra=tokenizer.save_tokenizer_files)
+    model_cfg = model_config_from(config)
+    # The folder records the preprocessing the model trained with (native min/max pixels, or the fixed size).
+    preprocessor = pipeline.processor_config(config.data).to_hf_preprocessor_config(model_cfg.vision)
+    write = functools.partial(tokenizer.save_tokenizer_files, preprocessor_config=preprocessor)
+    return save_sp_jax_folder(model_cfg, params, path, write_extra=write)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,23 +37,58 @@ def vision_forward_flops(v: VisionConfig, patches: int) -> float:
 
 
 def train_flops_per_step(
-    cfg: ModelConfig, batch_size: int, seq_len: int, supervised_tokens: float, patches_per_image: int
+    cfg: ModelConfig, batch_size: int, seq_len: int, supervised_tokens: float, image_patches: Sequence[int]
 ) -> float:
-    """Model FLOPs of one optimiser step (forward + backward = 3x forward) on `batch_size` padded samples.
+    """Model FLOPs of one optimiser step (forward + backward = 3x forward) on `batch_size` rows of `seq_len`.
 
-    Counts what the step computes: the decoder over all `seq_len` positions (causal attention: seq_len/2 keys on
-    average), the LM head at the step's `supervised_tokens` (all samples together; padding chunks are skipped), and one
-    RGB image plus (when depth is enabled) one depth image per sample through a tower. Frozen stage-1 weights are
-    counted like trainable ones (the usual MFU convention), so stage-1 MFU is an upper bound on work done.
+    Counts what the step computes: the decoder over all `seq_len` positions of every row (causal attention: seq_len/2
+    keys on average), the LM head at the step's `supervised_tokens` (all samples together; padding chunks are
+    skipped), and every real image (RGB and depth, `image_patches` patches each) through its tower, attending within
+    the image. Frozen stage-1 weights are counted like trainable ones (the usual MFU convention), so stage-1 MFU is an
+    upper bound on work done.
     """
     t = cfg.text
     nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
     layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
     lm = seq_len * (2 * t.num_hidden_layers * layer + 4 * t.num_hidden_layers * nh * hd * seq_len / 2)
     head = 2 * t.vocab_size * h
-    images = 2 if cfg.depth.enabled else 1
-    vision = images * vision_forward_flops(cfg.vision, patches_per_image)
-    return 3.0 * (batch_size * (lm + vision) + supervised_tokens * head)
+    vision = sum(vision_forward_flops(cfg.vision, n) for n in image_patches)
+    return 3.0 * (batch_size * lm + vision + supervised_tokens * head)
+
+
+def image_patches(batch: dict[str, Any]) -> list[int]:
+    """Patch count of every real image (RGB and depth) of a host batch: its vision segments, per row when the patch
+    arrays have a row axis (packed `[..., R, P]`), over the whole patch list otherwise (`[..., N]`)."""
+    counts: list[int] = []
+    for key in ("rgb", "depth"):
+        if key not in batch:
+            continue
+        segments = np.asarray(batch[key]["segment_ids"])
+        rows = segments.reshape(-1, segments.shape[-1])
+        for row in rows:
+            counts += np.bincount(row)[1:][np.bincount(row)[1:] > 0].tolist()
+    return counts
+
+
+def sample_count(batch: dict[str, Any]) -> int:
+    """Samples in a host batch: segment starts of `attention_mask` (a packed row holds several)."""
+    mask = np.asarray(batch["attention_mask"])
+    rows = mask.reshape(-1, mask.shape[-1])
+    starts = (rows != 0) & (rows != np.pad(rows, ((0, 0), (1, 0)))[:, :-1])
+    return int(starts.sum())
+
+
+def utilisation(batch: dict[str, Any]) -> dict[str, float]:
+    """Slot utilisation of a host batch: real tokens / token slots, real patches / patch slots (RGB and depth
+    towers together; 0 without images)."""
+    mask = np.asarray(batch["attention_mask"])
+    segments = [np.asarray(batch[k]["segment_ids"]) for k in ("rgb", "depth") if k in batch]
+    slots = sum(s.size for s in segments)
+    patches = sum(int((s != 0).sum()) for s in segments)
+    return {
+        "token_utilisation": float((mask != 0).sum() / mask.size),
+        "patch_utilisation": patches / slots if slots else 0.0,
+    }
 
 
 def measure_matmul_flops(n: int = 1024, repeats: int = 20) -> float:

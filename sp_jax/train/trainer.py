@@ -34,6 +34,7 @@ from sp_jax.train import checkpoint, metrics, optim
 from sp_jax.train.step import Batch, ModelFns, TrainState, init_state, make_train_step, state_shardings
 
 Hook = Callable[[int, TrainState], dict[str, float] | None]
+PROBE_BATCHES = 4  # packed data: batches read to measure samples per row (the length of an epoch in steps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +52,7 @@ class Data:
 
     iterator: Iterator[Batch]
     num_records: int
+    samples_per_row: float = 1.0  # packed batches: mean samples per row (an epoch is num_records / this rows)
 
 
 @dataclasses.dataclass
@@ -94,7 +96,17 @@ def build_data(config: ml_collections.ConfigDict, model_cfg: Any, micro_batch: i
     from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
 
     it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch)
-    return Data(iterator=it, num_records=n)
+    if not config.data.packing:
+        return Data(iterator=it, num_records=n)
+    # Packed: how many samples a row holds, measured on the first batches of a separate iterator (same seed: the same
+    # estimate on every run and resume), gives the length of an epoch in steps.
+    probe_config = config.data.copy_and_resolve_references()
+    probe_config.num_workers = 0
+    probe, _ = pipeline.make_iterator(probe_config, model_cfg, batch_size=micro_batch)
+    probe_batches = [next(probe) for _ in range(PROBE_BATCHES)]
+    rows = sum(b["input_ids"].shape[0] for b in probe_batches)
+    samples = sum(metrics.sample_count(b) for b in probe_batches)
+    return Data(iterator=it, num_records=n, samples_per_row=samples / rows)
 
 
 def bench_hook(config: ml_collections.ConfigDict, model_cfg: Any, workdir: Path) -> Hook:
@@ -122,11 +134,11 @@ def bench_hook(config: ml_collections.ConfigDict, model_cfg: Any, workdir: Path)
     return hook
 
 
-def stage_steps(config: ml_collections.ConfigDict, num_records: int) -> int:
+def stage_steps(config: ml_collections.ConfigDict, num_records: int, samples_per_row: float = 1.0) -> int:
     s = config[f"stage{config.train.stage}"]
     if s.num_steps > 0:
         return int(s.num_steps)
-    return max(1, math.ceil(s.epochs * num_records / config.train.batch_size))
+    return max(1, math.ceil(s.epochs * num_records / (config.train.batch_size * samples_per_row)))
 
 
 def _stacked_shardings(micro: Batch, mesh: jax.sharding.Mesh) -> Batch:
@@ -137,18 +149,22 @@ def _stacked_shardings(micro: Batch, mesh: jax.sharding.Mesh) -> Batch:
 
 
 def check_batch(micro: Batch, config: ml_collections.ConfigDict, step: int) -> None:
-    """Host-side checks the jitted step cannot make: static length and supervised positions per row."""
+    """Host-side checks the jitted step cannot make: static length and supervised positions per sample (per
+    segment of a row: a packed row holds several samples)."""
     seq_len, k = config.data.seq_len, config.data.max_answer_tokens
     if micro["input_ids"].shape[1] != seq_len:
         raise ValueError(
             f"step {step}: batch sequence length {micro['input_ids'].shape[1]} != config.data.seq_len {seq_len}"
         )
-    counts = (np.asarray(micro["loss_mask"]) > 0).sum(axis=1)
-    if counts.max(initial=0) > k:
-        row = int(counts.argmax())
-        raise ValueError(
-            f"step {step}: row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k}"
-        )
+    segments = np.asarray(micro["attention_mask"])
+    supervised = np.asarray(micro["loss_mask"]) > 0
+    for row in range(segments.shape[0]):
+        counts = np.bincount(segments[row][supervised[row]], minlength=1)
+        if counts.max() > k:
+            raise ValueError(
+                f"step {step}: row {row} has {int(counts.max())} supervised tokens > config.data.max_answer_tokens "
+                f"{k} (its sample {int(counts.argmax())})"
+            )
 
 
 class _Preemption:
@@ -204,7 +220,7 @@ def train(
     data = data or build_data(config, model_cfg, micro // jax.process_count())
     if tc.eval_every and tc.eval_bench:
         hooks = (*hooks, bench_hook(config, model_cfg, workdir))
-    total = stage_steps(config, data.num_records)
+    total = stage_steps(config, data.num_records, data.samples_per_row)
     mesh = sharding.make_mesh(**config.mesh)
     lead = jax.process_index() == 0
 
@@ -252,8 +268,10 @@ def train(
         m.update(
             step_time=dt,
             tokens_per_s=host["tokens"] / dt,
-            mfu=flops(m["tokens"]) / dt / peak,
+            mfu=flops(m["tokens"], host["image_patches"]) / dt / peak,
             batch_crc32=host["crc32"],
+            token_utilisation=host["token_utilisation"],
+            patch_utilisation=host["patch_utilisation"],
         )
         m["lr"] = next(v for k, v in m.items() if k.startswith("lr/"))
         if step % tc.log_every == 0 or step == total:
@@ -279,19 +297,17 @@ def train(
                 if step_fn is None:
                     stacked_sh = _stacked_shardings(micros[0], mesh)
                     step_fn = make_train_step(model.fns, opt, state_sh, stacked_sh, tc.logits_chunk)
-                    flops = functools.partial(
-                        metrics.train_flops_per_step,
-                        model_cfg,
-                        tc.batch_size,
-                        config.data.seq_len,
-                        patches_per_image=(config.data.image_size // model_cfg.vision.patch_size) ** 2,
-                    )
+                    seq_len = config.data.seq_len
+                    flops = functools.partial(metrics.train_flops_per_step, model_cfg, tc.batch_size, seq_len)
                 global_batch = jax.tree.map(
                     lambda x, s: jax.make_array_from_process_local_data(s, x), batch, stacked_sh
                 )
                 host = {
-                    "tokens": float(batch["attention_mask"].sum()) * jax.process_count(),
+                    "tokens": float((batch["attention_mask"] != 0).sum()) * jax.process_count(),
                     "crc32": zlib.crc32(np.ascontiguousarray(batch["input_ids"]).tobytes()),
+                    # every process's share is taken to look like this one's (list repetition)
+                    "image_patches": metrics.image_patches(batch) * jax.process_count(),
+                    **metrics.utilisation(batch),
                 }
                 state, device_metrics = step_fn(state, global_batch)
                 if pending is not None:
