@@ -260,9 +260,10 @@ class VisionTower(nn.Module):
         lead = inputs["segment_ids"].ndim
         flat = lambda a: a.reshape(-1, *a.shape[lead:])  # [R, P, ...] -> [R·P, ...]
         pixels = inputs["pixel_values"]  # [N, C*Tp*p*p] or [R, P, C*Tp*p*p]
-        want = (*inputs["segment_ids"].shape, self.config.vision.patch_dim)
-        if pixels.shape != want:
-            raise ValueError(f"pixel_values: shape {pixels.shape}, expected {want}")
+        patch_dim = self.config.vision.patch_dim
+        if pixels.shape != (*inputs["segment_ids"].shape, patch_dim):
+            rows = "R, P" if lead == 2 else "N"
+            raise ValueError(f"pixel_values: shape {pixels.shape}, expected [{rows}, {patch_dim}] like segment_ids")
         x = self.patch_embed(flat(pixels).astype(self._dtype))  # [N, D]
         taps = self.pos_embed(flat(inputs["pos_embed_index"]))  # [N, 4, D] float32
         pos = jnp.einsum("ntd,nt->nd", taps, flat(inputs["pos_embed_weight"]).astype(jnp.float32))

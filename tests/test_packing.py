@@ -104,7 +104,7 @@ def test_rows_hold_whole_samples_with_their_own_positions_and_image_segments(tok
     padding = batch["attention_mask"] == 0
     assert (batch["positions"][:, padding] == 0).all() and (batch["loss_mask"][padding] == 0).all()
     model_lib.check_batch(batch, DEPTH_CFG)
-    u = packing.utilisation(batch)
+    u = metrics.utilisation(batch)
     assert u["token_utilisation"] == pytest.approx(1 - padding.mean())
     seg = batch["rgb"]["segment_ids"]
     assert u["patch_utilisation"] == pytest.approx((seg != 0).mean())  # depth has the same patches
@@ -156,70 +156,70 @@ def assert_grads_close(g, want):
 
 
 class Case:
-    """One model config's packed batch, its samples one by one unpacked, and the unpacked reference grads."""
+    """One model config's packed batch, its samples one by one unpacked, and the unpacked reference: per-sample
+    losses (the samples as the rows of an unpacked batch) and gradients (one sample per accumulated micro-batch)."""
 
-    def __init__(self, cfg, tokenizer):
-        self.cfg = cfg
+    def __init__(self, cfg, params, tokenizer):
+        self.cfg, self.params = cfg, params
         self.module, self.fns = fns_for(cfg)
-        self.params = jax.jit(lambda: nn.unbox(model_lib.init_params(cfg, jax.random.key(1))))()
-        self.trainable = jax.tree.map(lambda _: True, self.params)
+        self.trainable = jax.tree.map(lambda _: True, params)
         exs = examples(cfg, tokenizer)
         self.packed = packed_rows(cfg, tokenizer)
         self.where = segments_of(self.packed, exs)
         alone = [exs[i] for i in sorted(self.where)]
         most = max(len(e["rgb"]["pixel_values"]) for e in alone)
-        self.singles = [proc.collate([e], cfg.vision, SEQ_LEN, most) for e in alone]  # one sample per micro-batch
+        self.singles = [proc.collate([e], cfg.vision, SEQ_LEN, most) for e in alone]
+        self.unpacked = proc.collate(alone, cfg.vision, SEQ_LEN)
+        self.unpacked_rows = {i: (row, 1) for row, i in enumerate(sorted(self.where))}
         grads = jax.jit(st.accumulated_grads(self.fns, self.trainable, chunk=CHUNK))
         self.want_grads, self.want = grads(self.params, stack(self.singles))
 
 
 @pytest.fixture(scope="module")
 def depth_case(tokenizer):
-    return Case(DEPTH_CFG, tokenizer)
+    params = jax.jit(lambda: nn.unbox(model_lib.init_params(DEPTH_CFG, jax.random.key(1))))()
+    return Case(DEPTH_CFG, params, tokenizer)
 
 
 @pytest.fixture(scope="module")
-def rgb_case(tokenizer):
-    return Case(RGB_CFG, tokenizer)
+def rgb_case(depth_case, tokenizer):
+    # The RGB-only model is the SpatialPoint one without its depth tower (one initialisation for both).
+    params = {k: v for k, v in depth_case.params.items() if k != "depth_visual"}
+    return Case(RGB_CFG, params, tokenizer)
 
 
-@pytest.mark.parametrize("case_name", ["depth_case", "rgb_case"])
-def test_packed_losses_and_gradients_equal_one_by_one_unpacked(case_name, request):
-    c = request.getfixturevalue(case_name)
+def test_packed_per_sample_losses_equal_unpacked(depth_case):
+    c = depth_case
     got = per_sample_ce(c.module, c.params, c.packed, c.where)
-    want = {}
-    for i, single in zip(sorted(c.where), c.singles, strict=True):
-        want |= {i: per_sample_ce(c.module, c.params, single, {i: (0, 1)})[i]}
+    want = per_sample_ce(c.module, c.params, c.unpacked, c.unpacked_rows)
     for i in want:
         assert got[i] == pytest.approx(want[i], rel=1e-5), i
+    assert sum(got.values()) / float(c.want["tokens"]) == pytest.approx(float(c.want["loss"]), rel=1e-5)
+
+
+def test_packed_gradients_equal_one_by_one_unpacked_without_depth(rgb_case):
+    c = rgb_case
     grads, m = jax.jit(st.accumulated_grads(c.fns, c.trainable, chunk=CHUNK))(c.params, stack([c.packed]))
     assert float(m["tokens"]) == float(c.want["tokens"])
     assert float(m["loss"]) == pytest.approx(float(c.want["loss"]), rel=1e-5)
-    assert float(m["loss"]) == pytest.approx(sum(want.values()) / float(m["tokens"]), rel=1e-5)
     assert_grads_close(grads, c.want_grads)
 
 
-def test_packed_grad_accumulation_equals_unpacked(depth_case):
+def test_packed_grad_accumulation_on_an_8_device_mesh_equals_one_by_one_unpacked(depth_case):
     c = depth_case
     rows = (slice(0, ROWS // 2), slice(ROWS // 2, ROWS))
     halves = [jax.tree.map(lambda x, s=s: x[s], c.packed) | {"positions": c.packed["positions"][:, s]} for s in rows]
-    grads, m = jax.jit(st.accumulated_grads(c.fns, c.trainable, chunk=CHUNK))(c.params, stack(halves))
-    assert float(m["loss"]) == pytest.approx(float(c.want["loss"]), rel=1e-5)
-    assert_grads_close(grads, c.want_grads)
-
-
-def test_packed_batch_on_an_8_device_mesh_equals_unpacked(depth_case):
-    c = depth_case
-    mesh = sharding.make_mesh(data=8, fsdp=1, tensor=1)
+    mesh = sharding.make_mesh(data=4, fsdp=1, tensor=2)  # 4 rows per micro-batch over 4, heads over 2
     bsh = jax.tree.map(
-        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(c.packed, mesh)
+        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(halves[0], mesh)
     )
     replicated = NamedSharding(mesh, PartitionSpec())
     fn = jax.jit(
         st.accumulated_grads(c.fns, c.trainable, groups=st.batch_shards(bsh), chunk=CHUNK),
         in_shardings=(jax.tree.map(lambda _: replicated, c.params), bsh),
     )
-    grads, m = fn(c.params, stack([c.packed]))
+    grads, m = fn(c.params, stack(halves))
+    assert float(m["tokens"]) == float(c.want["tokens"])
     assert float(m["loss"]) == pytest.approx(float(c.want["loss"]), rel=1e-5)
     assert_grads_close(grads, c.want_grads)
 
