@@ -4,6 +4,10 @@
     →  repeat  →  Processor (resize, depth encoding, patchify, chat template, loss mask, M-RoPE)  →  batch + collate
     (pad to seq_len and to batch·patches-per-image)  →  worker processes (`mp_prefetch`)
 
+With `data.packing` (`make_packed_dataset`) images keep their native size (smart-resize) and the processed examples
+are first-fit packed into rows of `seq_len` tokens and `patches_per_row` patches (`input_pipeline.packing`) before
+batching; the rest is the same.
+
 Sharding happens on record indices before shuffling, so the shards of different processes are disjoint and together
 cover the split (process i reads records i, i + n, i + 2n, ...; shard sizes differ by at most one). The pipeline is
 a pure function of (records, seed, shard): the same seed gives the same batches whatever the number of workers, and

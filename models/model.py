@@ -16,8 +16,8 @@ Functional API, every method a pure function of `(params, inputs)`:
 `<|image_pad|>` rows in flattened (B, T) order; padded patches (segment 0) give padded merged tokens, which are
 dropped (at the end of the patch list, or at the end of each row's patch budget in packed batches). DeepStack
 features are added to the outputs of the first K decoder layers at the same rows, at prefill only (`decode_step`
-never sees images). Prefill expects left padding (the last column is a real token of
-every row); the decode position of the n-th real token (0-based) is `n + rope_delta` on all three axes.
+never sees images). Prefill expects left padding (the last column is a real token of every row); the decode
+position of the n-th real token (0-based) is `n + rope_delta` on all three axes.
 
 SpatialPoint (`depth.input != "none"`): `batch["depth"]` is the same kind of dict for the encoded depth images (the
 encoding, the segment markers and the depth M-RoPE positions are all host side). The depth tower's merged tokens
