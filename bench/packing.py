@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> dict:
     from sp_jax.configs import mini  # noqa: PLC0415
     from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
     from sp_jax.input_pipeline import processor as proc  # noqa: PLC0415
-    from sp_jax.models import model as model_lib  # noqa: PLC0415
+    from sp_jax.models import adapter  # noqa: PLC0415
+    from sp_jax.models import batch as batch_lib  # noqa: PLC0415
     from sp_jax.train import metrics  # noqa: PLC0415
     from sp_jax.train import step as st  # noqa: PLC0415
 
@@ -119,16 +120,11 @@ def run(args: argparse.Namespace) -> dict:
         args.batches,
     )
 
-    module = model_lib.SpatialPointModel(cfg)
-    fns = st.ModelFns(
-        hidden=lambda p, b: module.apply({"params": p}, b),
-        head=lambda p: model_lib.lm_head_params(cfg, p),
-        logits=lambda head, h: module.apply({"params": head}, h, method="logits"),
-    )
-    params = jax.jit(lambda: nn.unbox(model_lib.init_params(cfg, jax.random.key(0))))()
+    fns = adapter.build_model(cfg)
+    params = jax.jit(lambda: nn.unbox(fns.init(jax.random.key(0))))()
     grads = jax.jit(st.accumulated_grads(fns, jax.tree.map(lambda _: True, params), chunk=args.logits_chunk))
     stacked = {
-        name: [jax.device_put(jax.tree.map(lambda x: np.asarray(x)[None], b)) for b in batches]
+        name: [jax.device_put(batch_lib.stack([b])) for b in batches]
         for name, batches in (("padded", padded), ("packed", packed))
     }
 
@@ -155,7 +151,7 @@ def run(args: argparse.Namespace) -> dict:
     }
     for name, batches in (("padded", padded), ("packed", packed)):
         u = [metrics.utilisation(b) for b in batches]
-        real_tokens = sum(int((np.asarray(b["attention_mask"]) != 0).sum()) for b in batches)
+        real_tokens = sum(int((np.asarray(b.attention_mask) != 0).sum()) for b in batches)
         samples = sum(metrics.sample_count(b) for b in batches)
         t = times[name]["median_s"]
         out["modes"][name] = {
@@ -164,13 +160,13 @@ def run(args: argparse.Namespace) -> dict:
             "real_tokens_per_s": real_tokens / t,
             "samples_per_s": samples / t,
             "samples_per_batch": samples / len(batches),
-            "batch_shape": list(np.shape(batches[0]["input_ids"])),
-            "patch_slots_per_batch": int(np.size(batches[0]["rgb"]["segment_ids"])),
+            "batch_shape": list(np.shape(batches[0].input_ids)),
+            "patch_slots_per_batch": int(np.size(batches[0].rgb["segment_ids"])),
             "step_pass_s": times[name],
         }
     out["modes"]["padded"].update(image_size=side, seq_len=padded_len)
     out["modes"]["packed"].update(seq_len=args.seq_len, patches_per_row=patches_per_row)
-    real_tokens = {n: sum(int((np.asarray(b["attention_mask"]) != 0).sum()) for b in bs) for n, bs in stacked.items()}
+    real_tokens = {n: sum(int((np.asarray(b.attention_mask) != 0).sum()) for b in bs) for n, bs in stacked.items()}
     out["ratio_real_tokens_per_s"] = (
         common.paired_ratio(times["padded"], times["packed"]) * real_tokens["packed"] / real_tokens["padded"]
     )

@@ -9,12 +9,12 @@ processor example is flattened into the features it packs (`packable`):
                                                                         N as its image, it lies on the same grid)
   per-sample meta rgb_grid, depth_grid [1, 3]                          (kept as one list per row)
 
-`PackedCollate` turns B packed rows into the batch of docs/architecture.md ("Packed batches"): `attention_mask` is
-grain's segment id of each token (1, 2, ... per sample in the row, 0 = padding), so the decoder attends causally
-within a sample only; `positions` are each sample's own M-RoPE ids (computed by the processor as if it were alone);
-`rgb` / `depth` are `[B, P, ...]` vision inputs, one image per sample with the sample's segment id, so the vision tower
-attends within an image and never across rows. grain's own per-feature `*_positions` (0..n-1 per segment) are not
-used: M-RoPE ids are not a running count.
+`PackedCollate` turns B packed rows into a `models.batch.Batch` (docs/architecture.md, "Packed batches"):
+`attention_mask` is grain's segment id of each token (1, 2, ... per sample in the row, 0 = padding), so the decoder
+attends causally within a sample only; `positions` are each sample's own M-RoPE ids (computed by the processor as if
+it were alone); `rgb` / `depth` are `[B, P, ...]` vision inputs, one image per sample with the sample's segment id, so
+the vision tower attends within an image and never across rows. grain's own per-feature `*_positions` (0..n-1 per
+segment) are not used: M-RoPE ids are not a running count.
 
 A sample that cannot fit an empty row is an error naming the record (`pipeline.ProcessRecord` checks both budgets
 before packing), never truncated.
@@ -29,6 +29,7 @@ import grain
 import numpy as np
 
 from sp_jax.models import vision_layout
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import VisionConfig
 
 TOKEN_FEATURES = ("input_ids", "positions", "targets", "loss_mask")
@@ -64,7 +65,7 @@ def pack(
 
 
 class PackedCollate:
-    """Picklable batch_fn: B packed rows → the packed batch dict (static shapes [B, T] and [B, P, ...])."""
+    """Picklable batch_fn: B packed rows → a packed `Batch` (static shapes [B, T] and [B, P, ...])."""
 
     def __init__(self, vision: VisionConfig, patches_per_row: int):
         self.vision, self.patches_per_row = vision, patches_per_row
@@ -84,16 +85,14 @@ class PackedCollate:
                 raise ValueError(f"packed row: {key} image segments differ from the samples' (one image per sample)")
         return {k: np.stack([r[k] for r in per_row]) for k in per_row[0]}
 
-    def __call__(self, rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    def __call__(self, rows: Sequence[dict[str, Any]]) -> Batch:
         stack = lambda key: np.stack([r[key] for r in rows])
-        batch = {
-            "input_ids": stack("input_ids"),
-            "attention_mask": stack("input_ids_segment_ids"),
-            "positions": np.ascontiguousarray(stack("positions").transpose(2, 0, 1)),  # [3, B, T]
-            "loss_mask": stack("loss_mask"),
-            "targets": stack("targets"),
-        }
-        for key in TOWERS:
-            if key in rows[0]:
-                batch[key] = self._tower(rows, key)
-        return batch
+        return Batch(
+            input_ids=stack("input_ids"),
+            attention_mask=stack("input_ids_segment_ids"),
+            positions=np.ascontiguousarray(stack("positions").transpose(2, 0, 1)),  # [3, B, T]
+            rgb=self._tower(rows, "rgb"),
+            depth=self._tower(rows, "depth") if "depth" in rows[0] else None,
+            loss_mask=stack("loss_mask"),
+            targets=stack("targets"),
+        )

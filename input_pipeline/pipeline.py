@@ -25,6 +25,7 @@ import ml_collections
 
 from sp_jax.input_pipeline import packing, tfds_builder
 from sp_jax.input_pipeline import processor as processor_lib
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 
@@ -64,7 +65,7 @@ class Collate:
             pad_token_id,
         )
 
-    def __call__(self, examples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    def __call__(self, examples: Sequence[dict[str, Any]]) -> Batch:
         return processor_lib.collate(
             examples, self.vision, self.seq_len, self.pad_patches_to, "right", pad_token_id=self.pad_token_id
         )
@@ -180,7 +181,7 @@ def make_iterator(
       resolution, `min_pixels` / `max_pixels`), `num_workers`, `shuffle_seed` (used unless `seed` is given);
       `packing` (bool) with `patches_per_row` and `packing_bins` (0 = 4·batch_size) for packed batches.
     batch_size: per process (rows, when packing). Shards default to `grain.sharding.ShardByJaxProcess()`.
-    The iterator yields batch dicts (docs/architecture.md) and has `get_state()` / `set_state(state)`.
+    The iterator yields `models.batch.Batch`es and has `get_state()` / `set_state(state)`.
     """
     processor = processor_lib.Processor(model_config, processor_config(data_config), tokenizer)
     source = tfds_builder.RecordSource(data_config.path, data_config.split)

@@ -18,6 +18,8 @@ from sp_jax import tokenizer as tk
 from sp_jax.configs import common, mini
 from sp_jax.input_pipeline import packing, pipeline, tfds_builder
 from sp_jax.input_pipeline import processor as proc
+from sp_jax.models import adapter
+from sp_jax.models import batch as batch_lib
 from sp_jax.models import model as model_lib
 from sp_jax.train import metrics, trainer
 from sp_jax.train import step as st
@@ -75,11 +77,11 @@ def packed_rows(cfg, tokenizer, rows=ROWS):
 def segments_of(batch, exs):
     """{example index: (row, segment)} for every sample packed in `batch`, found by its token ids."""
     where = {}
-    for b in range(batch["input_ids"].shape[0]):
-        for seg in np.unique(batch["attention_mask"][b]):
+    for b in range(batch.input_ids.shape[0]):
+        for seg in np.unique(batch.attention_mask[b]):
             if seg == 0:
                 continue
-            ids = batch["input_ids"][b][batch["attention_mask"][b] == seg]
+            ids = batch.input_ids[b][batch.attention_mask[b] == seg]
             (i,) = [i for i, e in enumerate(exs) if np.array_equal(e["input_ids"], ids)]
             where[i] = (b, seg)
     return where
@@ -92,21 +94,23 @@ def test_rows_hold_whole_samples_with_their_own_positions_and_image_segments(tok
     assert len(where) > ROWS  # several samples per row
     assert sorted(where) == list(range(len(where)))  # first fit in order: a prefix of the records, none split
     for i, (b, seg) in where.items():
-        cols = batch["attention_mask"][b] == seg
+        cols = batch.attention_mask[b] == seg
         assert np.ptp(np.flatnonzero(cols)) + 1 == cols.sum()  # contiguous
-        np.testing.assert_array_equal(batch["positions"][:, b, cols], exs[i]["positions"])  # as if alone
-        np.testing.assert_array_equal(batch["loss_mask"][b, cols], exs[i]["loss_mask"])
-        np.testing.assert_array_equal(batch["targets"][b, cols], exs[i]["targets"])
+        np.testing.assert_array_equal(batch.positions[:, b, cols], exs[i]["positions"])  # as if alone
+        np.testing.assert_array_equal(batch.loss_mask[b, cols], exs[i]["loss_mask"])
+        np.testing.assert_array_equal(batch.targets[b, cols], exs[i]["targets"])
         for key in ("rgb", "depth"):
-            pix = batch[key]["segment_ids"][b] == seg  # the sample's image is its own vision segment in the row
-            np.testing.assert_array_equal(batch[key]["pixel_values"][b, pix], exs[i][key]["pixel_values"])
-    assert batch["input_ids"].shape == (ROWS, SEQ_LEN) and batch["rgb"]["pixel_values"].shape[:2] == (ROWS, PATCHES)
-    padding = batch["attention_mask"] == 0
-    assert (batch["positions"][:, padding] == 0).all() and (batch["loss_mask"][padding] == 0).all()
+            pix = (
+                getattr(batch, key)["segment_ids"][b] == seg
+            )  # the sample's image is its own vision segment in the row
+            np.testing.assert_array_equal(getattr(batch, key)["pixel_values"][b, pix], exs[i][key]["pixel_values"])
+    assert batch.input_ids.shape == (ROWS, SEQ_LEN) and batch.rgb["pixel_values"].shape[:2] == (ROWS, PATCHES)
+    padding = batch.attention_mask == 0
+    assert (batch.positions[:, padding] == 0).all() and (batch.loss_mask[padding] == 0).all()
     model_lib.check_batch(batch, DEPTH_CFG)
     u = metrics.utilisation(batch)
     assert u["token_utilisation"] == pytest.approx(1 - padding.mean())
-    seg = batch["rgb"]["segment_ids"]
+    seg = batch.rgb["segment_ids"]
     assert u["patch_utilisation"] == pytest.approx((seg != 0).mean())  # depth has the same patches
 
 
@@ -124,25 +128,19 @@ def test_a_sample_over_a_row_budget_is_an_error_naming_the_record(tokenizer):
 
 
 def fns_for(cfg):
-    module = model_lib.SpatialPointModel(cfg)
-    return module, st.ModelFns(
-        hidden=lambda p, b: module.apply({"params": p}, b),
-        head=lambda p: model_lib.lm_head_params(cfg, p),
-        logits=lambda head, h: module.apply({"params": head}, h, method="logits"),
-    )
+    return model_lib.SpatialPointModel(cfg), adapter.build_model(cfg)
 
 
-def stack(micros):
-    return jax.tree.map(lambda *xs: np.stack(xs), *micros)
+stack = batch_lib.stack
 
 
 def per_sample_ce(module, params, batch, segments):
     """{key: summed answer cross-entropy} of each (row, segment) in `segments` ({key: (row, segment)})."""
     hidden = np.asarray(jax.jit(lambda p, b: module.apply({"params": p}, b))(params, batch))
-    rows = np.nonzero(batch["loss_mask"] > 0)
+    rows = np.nonzero(batch.loss_mask > 0)
     logits = module.apply({"params": params}, jnp.asarray(hidden[rows]), method="logits")
-    nll = np.asarray(-jax.nn.log_softmax(logits)[np.arange(len(rows[0])), batch["targets"][rows]])
-    owner = batch["attention_mask"][rows]
+    nll = np.asarray(-jax.nn.log_softmax(logits)[np.arange(len(rows[0])), batch.targets[rows]])
+    owner = batch.attention_mask[rows]
     return {k: float(nll[(rows[0] == b) & (owner == seg)].sum()) for k, (b, seg) in segments.items()}
 
 
@@ -208,14 +206,12 @@ def test_packed_gradients_equal_one_by_one_unpacked_without_depth(rgb_case):
 def test_packed_grad_accumulation_on_an_8_device_mesh_equals_one_by_one_unpacked(depth_case):
     c = depth_case
     rows = (slice(0, ROWS // 2), slice(ROWS // 2, ROWS))
-    halves = [jax.tree.map(lambda x, s=s: x[s], c.packed) | {"positions": c.packed["positions"][:, s]} for s in rows]
+    halves = [jax.tree.map(lambda x, s=s: x[s], c.packed).replace(positions=c.packed.positions[:, s]) for s in rows]
     mesh = sharding.make_mesh(data=4, fsdp=1, tensor=2)  # 4 rows per micro-batch over 4, heads over 2
-    bsh = jax.tree.map(
-        lambda s: NamedSharding(mesh, PartitionSpec(None, *s.spec)), sharding.batch_shardings(halves[0], mesh)
-    )
+    bsh = sharding.batch_shardings(stack(halves), mesh, stacked=True)
     replicated = NamedSharding(mesh, PartitionSpec())
     fn = jax.jit(
-        st.accumulated_grads(c.fns, c.trainable, groups=st.batch_shards(bsh), chunk=CHUNK),
+        st.accumulated_grads(c.fns, c.trainable, groups=sharding.batch_shard_count(mesh), chunk=CHUNK),
         in_shardings=(jax.tree.map(lambda _: replicated, c.params), bsh),
     )
     grads, m = fn(c.params, stack(halves))
@@ -238,9 +234,9 @@ class TinyLM(nn.Module):
         w = self.param(
             "kernel", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vit_patch", "vit_embed")), (1536, 8)
         )
-        pixels = batch["rgb"]["pixel_values"]
+        pixels = batch.rgb["pixel_values"]
         feature = jnp.tanh(pixels.reshape(pixels.shape[0], -1, 1536) @ w).mean(1)  # [B, 8]
-        return emb[batch["input_ids"]] + feature[:, None]
+        return emb[batch.input_ids] + feature[:, None]
 
     def logits(self, h):
         return h @ self.variables["params"]["embedding"].T
@@ -248,14 +244,15 @@ class TinyLM(nn.Module):
 
 def tiny_model():
     m = TinyLM()
-    example = {"input_ids": np.zeros((1, 4), np.int32), "rgb": {"pixel_values": np.zeros((1, 4, 1536), np.float32)}}
-    return trainer.Model(
+    ids = np.zeros((1, 4), np.int32)
+    example = batch_lib.Batch(
+        input_ids=ids, attention_mask=ids, positions=ids[None], rgb={"pixel_values": np.zeros((1, 4, 1536), np.float32)}
+    )
+    return adapter.ModelFns(
         init=lambda rng: {"language_model": m.init(rng, example)["params"]},
-        fns=st.ModelFns(
-            hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
-            head=lambda p: {"embedding": p["language_model"]["embedding"]},
-            logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
-        ),
+        hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
+        head=lambda p: {"embedding": p["language_model"]["embedding"]},
+        logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
     )
 
 
@@ -294,7 +291,7 @@ def test_packed_iterator_resumes_exactly(packed_config, tokenizer):
 def test_trainer_logs_utilisation_and_counts_epochs_in_packed_rows(packed_config, tmp_path):
     c = packed_config.copy_and_resolve_references()
     c.stage2.update(num_steps=-1, epochs=1.0)
-    data = trainer.build_data(c, RGB_CFG, 2)
+    data = trainer.pipeline_data(c, RGB_CFG, 2)
     assert data.samples_per_row >= 2  # measured: several samples per row
     total = trainer.stage_steps(c, data.num_records, data.samples_per_row)
     assert total == int(np.ceil(12 / (2 * data.samples_per_row)))

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 # Dense bf16 peak per chip (vendor data sheets); used when the config gives no `train.peak_flops`.
@@ -36,6 +37,20 @@ def vision_forward_flops(v: VisionConfig, patches: int) -> float:
     return per_patch * patches
 
 
+def text_forward_flops(cfg: ModelConfig, tokens_per_sample: int, head_positions: float) -> dict[str, float]:
+    """Forward FLOPs of the decoder on one sample (spec §7.4): matmuls over `tokens_per_sample`, causal attention
+    (S/2 keys on average) and the LM head at `head_positions` positions."""
+    t = cfg.text
+    nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
+    layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
+    s = tokens_per_sample
+    return {
+        "layers": s * 2 * t.num_hidden_layers * layer,
+        "attention": s * 4 * t.num_hidden_layers * nh * hd * (s / 2),
+        "lm_head": head_positions * 2 * t.vocab_size * h,
+    }
+
+
 def train_flops_per_step(
     cfg: ModelConfig, batch_size: int, seq_len: int, supervised_tokens: float, image_patches: Sequence[int]
 ) -> float:
@@ -47,42 +62,40 @@ def train_flops_per_step(
     the image. Frozen stage-1 weights are counted like trainable ones (the usual MFU convention), so stage-1 MFU is an
     upper bound on work done.
     """
-    t = cfg.text
-    nh, nkv, hd, h = t.num_attention_heads, t.num_key_value_heads, t.head_dim, t.hidden_size
-    layer = h * nh * hd + 2 * h * nkv * hd + nh * hd * h + 3 * h * t.intermediate_size
-    lm = seq_len * (2 * t.num_hidden_layers * layer + 4 * t.num_hidden_layers * nh * hd * seq_len / 2)
-    head = 2 * t.vocab_size * h
+    per_row = text_forward_flops(cfg, seq_len, head_positions=0)
+    lm = per_row["layers"] + per_row["attention"]
+    head = text_forward_flops(cfg, 0, supervised_tokens)["lm_head"]
     vision = sum(vision_forward_flops(cfg.vision, n) for n in image_patches)
-    return 3.0 * (batch_size * lm + vision + supervised_tokens * head)
+    return 3.0 * (batch_size * lm + vision + head)
 
 
-def image_patches(batch: dict[str, Any]) -> list[int]:
+def image_patches(batch: Batch) -> list[int]:
     """Patch count of every real image (RGB and depth) of a host batch: its vision segments, per row when the patch
     arrays have a row axis (packed `[..., R, P]`), over the whole patch list otherwise (`[..., N]`)."""
     counts: list[int] = []
-    for key in ("rgb", "depth"):
-        if key not in batch:
+    for images in (batch.rgb, batch.depth):
+        if images is None:
             continue
-        segments = np.asarray(batch[key]["segment_ids"])
+        segments = np.asarray(images["segment_ids"])
         rows = segments.reshape(-1, segments.shape[-1])
         for row in rows:
             counts += np.bincount(row)[1:][np.bincount(row)[1:] > 0].tolist()
     return counts
 
 
-def sample_count(batch: dict[str, Any]) -> int:
+def sample_count(batch: Batch) -> int:
     """Samples in a host batch: segment starts of `attention_mask` (a packed row holds several)."""
-    mask = np.asarray(batch["attention_mask"])
+    mask = np.asarray(batch.attention_mask)
     rows = mask.reshape(-1, mask.shape[-1])
     starts = (rows != 0) & (rows != np.pad(rows, ((0, 0), (1, 0)))[:, :-1])
     return int(starts.sum())
 
 
-def utilisation(batch: dict[str, Any]) -> dict[str, float]:
+def utilisation(batch: Batch) -> dict[str, float]:
     """Slot utilisation of a host batch: real tokens / token slots, real patches / patch slots (RGB and depth
     towers together; 0 without images)."""
-    mask = np.asarray(batch["attention_mask"])
-    segments = [np.asarray(batch[k]["segment_ids"]) for k in ("rgb", "depth") if k in batch]
+    mask = np.asarray(batch.attention_mask)
+    segments = [np.asarray(images["segment_ids"]) for images in (batch.rgb, batch.depth) if images is not None]
     slots = sum(s.size for s in segments)
     patches = sum(int((s != 0).sum()) for s in segments)
     return {
