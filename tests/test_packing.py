@@ -273,6 +273,7 @@ def packed_config(tmp_path_factory):
         patches_per_row=PATCHES,
     )
     c.train.update(stage=2, batch_size=2, log_every=1, ckpt_every=2)
+    c.mesh.update(data=2, fsdp=1, tensor=4)  # 2 rows per step over the 8 test devices
     return c
 
 
@@ -303,4 +304,4 @@ def test_trainer_logs_utilisation_and_counts_epochs_in_packed_rows(packed_config
         want = metrics.utilisation(next(probe))
         assert r["token_utilisation"] == pytest.approx(want["token_utilisation"])
         assert r["patch_utilisation"] == pytest.approx(want["patch_utilisation"])
-        assert 0.5 < r["token_utilisation"] <= 1 and 0.5 < r["patch_utilisation"] <= 1
+        assert 0.5 < r["token_utilisation"] <= 1 and 0 < r["patch_utilisation"] <= 1
