@@ -21,10 +21,11 @@ from sp_jax.configs import common
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = common.base_config()  # model fields left unset: ModelConfig() is Qwen3-VL-4B-Instruct
     c.model.runtime.update(scan_layers=True, remat_policy="full", dtype="bfloat16", param_dtype="float32")
+    # Answers are one token per digit: 10 points of (999, 999, 65535) take 171 supervised tokens; 192 holds 11.
     # Native resolution (Qwen's smart-resize within the 4B preprocessor's pixel bounds) with packed rows: a 640x480
     # frame is 300 image + 300 depth tokens and 1200 patches per tower, a 1280x720 one 880 + 880 tokens and 3520
     # patches, so a row of 4096 tokens gets 7168 patches (1.75 per token, between the two) and holds ~5 VGA samples.
-    c.data.update(seq_len=4096, max_answer_tokens=96, image_size=0, packing=True, patches_per_row=7168, num_workers=8)
+    c.data.update(seq_len=4096, max_answer_tokens=192, image_size=0, packing=True, patches_per_row=7168, num_workers=8)
     c.mesh.update(data=1, fsdp=8, tensor=1)
     c.optim.update(lr=1e-5, warmup_frac=0.03, weight_decay=0.0, clip_norm=1.0)
     # The paper gives 1 epoch for training and does not state stage 1's length; it is one epoch here too.

@@ -154,15 +154,23 @@ def make_packed_dataset(
     return ds.batch(batch_size, drop_remainder=True, batch_fn=packing.PackedCollate(vision, patches_per_row))
 
 
-def processor_config(data_config: ml_collections.ConfigDict) -> processor_lib.ProcessorConfig:
-    """The preprocessing `config.data` trains with: a fixed `image_size` (int or (H, W)), or 0 = native resolution
-    (Qwen's smart-resize between `min_pixels` and `max_pixels`); `max_length` = `seq_len`."""
-    size = data_config.image_size
-    if not size:
-        bounds = {k: data_config[k] for k in ("min_pixels", "max_pixels") if k in data_config}
-        return processor_lib.ProcessorConfig(image_size=None, max_length=data_config.seq_len, **bounds)
-    size = (size, size) if isinstance(size, int) else tuple(size)
-    return processor_lib.ProcessorConfig(image_size=size, max_length=data_config.seq_len)
+def check_answer_budget(
+    answers: Sequence[tuple[str, str]], processor: processor_lib.Processor, max_answer_tokens: int
+) -> int:
+    """The longest supervised answer (tokens incl. `<|im_end|>`) of `answers` [(id, text)]; raises ValueError naming
+    the longest record when it exceeds `max_answer_tokens` (a sample that long would stop training mid-run)."""
+    counts = processor.supervised_tokens([a for _, a in answers])
+    if not counts:
+        return 0
+    longest = int(max(range(len(counts)), key=counts.__getitem__))
+    if counts[longest] > max_answer_tokens:
+        n_over = sum(c > max_answer_tokens for c in counts)
+        raise ValueError(
+            f"record {answers[longest][0]!r}: its answer is {counts[longest]} tokens (with <|im_end|>), over "
+            f"config.data.max_answer_tokens = {max_answer_tokens} ({n_over} of {len(counts)} records are); set "
+            f"config.data.max_answer_tokens >= {counts[longest]}"
+        )
+    return counts[longest]
 
 
 def make_iterator(
@@ -181,10 +189,14 @@ def make_iterator(
       resolution, `min_pixels` / `max_pixels`), `num_workers`, `shuffle_seed` (used unless `seed` is given);
       `packing` (bool) with `patches_per_row` and `packing_bins` (0 = 4·batch_size) for packed batches.
     batch_size: per process (rows, when packing). Shards default to `grain.sharding.ShardByJaxProcess()`.
-    The iterator yields `models.batch.Batch`es and has `get_state()` / `set_state(state)`.
+    The iterator yields `models.batch.Batch`es and has `get_state()` / `set_state(state)`. Before any batch, every
+    answer of the split is checked against `max_answer_tokens` (`check_answer_budget`).
     """
-    processor = processor_lib.Processor(model_config, processor_config(data_config), tokenizer)
+    processor = processor_lib.Processor(
+        model_config, processor_lib.ProcessorConfig.for_training(data_config), tokenizer
+    )
     source = tfds_builder.RecordSource(data_config.path, data_config.split)
+    check_answer_budget(source.answers(), processor, data_config.max_answer_tokens)
     if shard_index is None or shard_count is None:
         shard = grain.sharding.ShardByJaxProcess()
         shard_index, shard_count = shard.shard_index, shard.shard_count

@@ -113,8 +113,12 @@ class Sampler:
         self.generation_config = dict(generation_config or checkpoint.generation_config_dict(config))
         self.eos_ids, self.pad_id = eos_and_pad_ids(self.generation_config, config)
         module = SpatialPointModel(config)
-        hidden = lambda p, b: module.apply({"params": p}, b)
-        self._logits = jax.jit(lambda p, b: module.apply({"params": p}, hidden(p, b), method="logits"))
+
+        def logits(p: dict[str, Any], b: Batch) -> jax.Array:
+            with sharding.logical_rules(mesh):  # the model's activation constraints act on a mesh
+                return module.apply({"params": p}, module.apply({"params": p}, b), method="logits")
+
+        self._logits = jax.jit(logits)
 
     @classmethod
     def from_folder(
@@ -182,6 +186,8 @@ class Sampler:
         rows that stopped early are padded with `pad_id`. `batch.rope_deltas` continue the M-RoPE positions."""
         if max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
+        if batch.rope_deltas is None:
+            raise ValueError("batch.rope_deltas: needed to continue the M-RoPE positions (collate sets them)")
         if (np.asarray(batch.attention_mask)[:, -1] == 0).any():
             raise ValueError("generate expects left padding: the last column of attention_mask must be 1 in every row")
         tokens, length = gen.generate_jit(
@@ -194,6 +200,7 @@ class Sampler:
             eos_ids=tuple(int(e) for e in (self.eos_ids if eos_ids is None else eos_ids)),
             pad_id=int(self.pad_id if pad_id is None else pad_id),
             sampling=sampling,
+            mesh=self.mesh,
         )
         return np.asarray(tokens)[:, : int(length)]
 

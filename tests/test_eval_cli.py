@@ -9,6 +9,9 @@ from PIL import Image
 from sp_jax import cli, points
 from sp_jax.eval import bench, report
 from sp_jax.eval import run as run_lib
+from sp_jax.generate import SamplingConfig
+from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
+from sp_jax.sampler import Sampler
 
 
 @pytest.fixture
@@ -111,10 +114,11 @@ def test_draw_query_marks_points(bench_file, tmp_path):
     result = metrics.score_query(q, "[(400, 300, 800), (900, 900, 800)]", metrics.PAPER_RULES)
     report.draw_query(result, tmp_path / "fig.png")
     image = np.asarray(Image.open(tmp_path / "fig.png"))
-    x, y = points.from_uv(900, 900, 80, 60)
-    r = int(max(3.0, 0.012 * 80))
-    assert tuple(image[int(y) - r, int(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
-    assert image.shape == (60, 80, 3)
+    scale = report.MIN_FIGURE_SIDE / 80  # upscaled to 384 px on the longer side, the caption below
+    x, y = ((c + 0.5) * scale - 0.5 for c in points.from_uv(900, 900, 80, 60))
+    r = max(5.0, 0.015 * 384)
+    assert tuple(image[round(y - r), round(x)]) == (230, 40, 40)  # the wrong point's red circle, top edge
+    assert image.shape[1] == 384 and image.shape[0] > 288  # 60 px * 4.8 + the instruction
 
 
 @pytest.mark.slow
@@ -127,11 +131,8 @@ def test_model_adapter_end_to_end(bench_file, tmp_path):
     from flax import linen as nn
     from hf_reference import tiny_config
 
-    from sp_jax.generate import SamplingConfig
-    from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
     from sp_jax.models.config import ModelConfig
     from sp_jax.models.model import init_params
-    from sp_jax.sampler import Sampler
 
     d = ModelConfig()  # the real Qwen3-VL token ids, so the bundled tokenizer matches
     ids = {
@@ -144,5 +145,12 @@ def test_model_adapter_end_to_end(bench_file, tmp_path):
     fn = run_lib.sampler_generate_fn(sampler, SamplingConfig(do_sample=False), 4)
     scores = run_lib.run(bench_file, fn, tmp_path / "out", batch_size=2)
     preds = [json.loads(line) for line in (tmp_path / "out" / "predictions.jsonl").read_text().splitlines()]
-    assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"] and all(isinstance(p["text"], str) for p in preds)
-    assert set(scores.metrics) == {"touchable", "air", "missing"}
+    # Each saved answer is the sampler's greedy answer to that query (run() kept ids and answers together), and the
+    # returned scores are `sp-jax eval score` of the saved file.
+    queries = {q.id: q for q in bench.load_bench(bench_file)}
+    assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"]
+    assert [p["text"] for p in preds] == [fn([queries[p["id"]]])[0] for p in preds]
+    out = tmp_path / "rescored.json"
+    argv = ["eval", "score", "--bench", str(bench_file), "--pred", str(tmp_path / "out" / "predictions.jsonl")]
+    assert cli.main([*argv, "--out", str(out)]) == 0
+    assert json.loads(json.dumps(scores.metrics)) == json.loads(out.read_text())

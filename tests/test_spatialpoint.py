@@ -1,4 +1,4 @@
-"""SpatialPoint's switches (DESIGN §2) in the JAX model, and its logits against the PyTorch SpatialPoint module.
+"""SpatialPoint's switches (docs/spatialpoint.md) in the JAX model; its logits against the PyTorch SpatialPoint module.
 
 One tiny network with the real Qwen3-VL token ids (so the real processor and tokenizer build the inputs) and the
 full 151936-row vocabulary. Its weights come from a random PyTorch SpatialPoint (`sp_jax.hf.torch_spatialpoint`, a
@@ -24,10 +24,14 @@ from hf_reference import tiny_config, tiny_hf_model
 from sp_jax.hf import checkpoint
 from sp_jax.hf.torch_spatialpoint import SpatialPointForConditionalGeneration
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig, collate
+from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel, check_batch, depth_tower_from_rgb, example_batch, init_params
 from sp_jax.models.vision import VisionTower
 from sp_jax.tokenizer import load_tokenizer
+
+# Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
+pytestmark = pytest.mark.highest_precision
 
 REAL_IDS = dict(image_token_id=151655, video_token_id=151656, vision_start_token_id=151652, vision_end_token_id=151653)
 IMG, VS, VE = 151655, 151652, 151653
@@ -142,7 +146,7 @@ def examples(config: ModelConfig, tokenizer, frames) -> list[dict]:
     ]
 
 
-def batch_for(config: ModelConfig, tokenizer, frames) -> dict:
+def batch_for(config: ModelConfig, tokenizer, frames) -> Batch:
     """Two samples of different lengths, left padded (the generation layout)."""
     return collate(examples(config, tokenizer, frames), config.vision, padding_side="left", pad_token_id=151643)
 

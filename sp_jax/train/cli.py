@@ -12,7 +12,6 @@ the mesh), then the data set and the workdir; each problem is a `UserError` nami
 from __future__ import annotations
 
 import argparse
-import functools
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -116,14 +115,18 @@ def main(argv: list[str]) -> int:
 
 
 def export_model(config: ml_collections.ConfigDict, params: Any, path: Path) -> Path:
-    """The finished stage's parameters as an sp-jax folder (config.json, orbax params, tokenizer/processor files)."""
+    """The finished stage's parameters as an sp-jax folder (config.json, orbax params, tokenizer/processor files);
+    its `preprocessor_config.json` records the image resize the model was trained with, for every inference path."""
     from sp_jax import tokenizer  # noqa: PLC0415
     from sp_jax.configs.common import model_config_from  # noqa: PLC0415
     from sp_jax.hf.checkpoint import save_sp_jax_folder  # noqa: PLC0415
-    from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
+    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
 
-    model_cfg = model_config_from(config)
-    # The folder records the preprocessing the model trained with (native min/max pixels, or the fixed size).
-    preprocessor = pipeline.processor_config(config.data).to_hf_preprocessor_config(model_cfg.vision)
-    write = functools.partial(tokenizer.save_tokenizer_files, preprocessor_config=preprocessor)
-    return save_sp_jax_folder(model_cfg, params, path, write_extra=write)
+    model_config = model_config_from(config)
+    preprocessor = ProcessorConfig.for_training(config.data).to_hf_preprocessor_config(model_config.vision)
+    return save_sp_jax_folder(
+        model_config,
+        params,
+        path,
+        write_extra=lambda folder: tokenizer.save_tokenizer_files(folder, preprocessor_config=preprocessor),
+    )

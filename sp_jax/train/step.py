@@ -23,6 +23,7 @@ from sp_jax import sharding
 from sp_jax.models.adapter import ModelFns
 from sp_jax.models.batch import Batch
 from sp_jax.train import loss
+from sp_jax.train.metrics import group_norms
 from sp_jax.train.state import StateLayout, TrainState
 
 
@@ -78,17 +79,25 @@ def make_train_step(
     """`train_step(state, batch) -> (state, metrics)`, jitted with the layout's shardings, donating `state`.
 
     `batch_shardings`: of the `[A, ...]` stack (`sharding.batch_shardings(stack, mesh, stacked=True)`).
-    `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time).
+    `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time). The step
+    is traced under the mesh and the logical-axis rules (`sharding.logical_rules`), so the models' activation
+    constraints act.
     """
     opt, shardings = layout.opt, layout.shardings
     grads_fn = accumulated_grads(fns, opt.trainable, sharding.batch_shard_count(layout.mesh), logits_chunk)
 
     def step(state: TrainState, batch: Batch):
+        with sharding.logical_rules(layout.mesh):
+            return update(state, batch)
+
+    def update(state: TrainState, batch: Batch):
         grads, metrics = grads_fn(state.params, batch)
         updates, opt_state = opt.tx.update(grads, state.opt_state, state.params)
         # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
         params = jax.tree.map(lambda p, u, t: p + u.astype(p.dtype) if t else p, state.params, updates, opt.trainable)
         metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
+        # Per part of the model (towers, mergers, DeepStack, LM, embedding): what the loss asks of it and what moves.
+        metrics.update(group_norms("grad_norm", grads) | group_norms("update_norm", updates))
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
     replicated = NamedSharding(layout.mesh, PartitionSpec())
