@@ -22,6 +22,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from sp_jax import depth as depth_lib
+from sp_jax import image_files
 from sp_jax.errors import UserError
 from sp_jax.points import Prediction
 from sp_jax.sampler import DEFAULT_MAX_NEW_TOKENS, Sampler
@@ -32,32 +33,18 @@ from sp_jax.sampler import DEFAULT_MAX_NEW_TOKENS, Sampler
 def load_rgb(path: str | Path) -> np.ndarray:
     """An image file → uint8 [H, W, 3] (alpha dropped, grayscale expanded)."""
     try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
-    except OSError as e:
-        raise ValueError(f"--image: cannot read {path}: {e}") from e
+        return image_files.read_rgb(path)
+    except image_files.ImageFileError as e:
+        raise UserError(f"--image: {e}") from e
 
 
 def load_depth(path: str | Path) -> np.ndarray:
-    """A single-channel 16-bit depth image → its integer values [H, W], unscaled (8-bit images are refused: they
-    cannot hold millimetres; a map with almost no valid pixel warns)."""
+    """A single-channel 16-bit depth image → its integer values [H, W], unscaled (`--depth-scale` applies after;
+    8-bit images are refused: they cannot hold millimetres; a map with almost no valid pixel warns)."""
     try:
-        with Image.open(path) as im:
-            if im.mode not in ("I;16", "I;16B", "I;16L", "I", "L"):
-                raise ValueError(
-                    f"--depth: {path} has image mode {im.mode!r}; expected a single-channel integer depth image "
-                    "(e.g. a 16-bit PNG)"
-                )
-            values = np.asarray(im)
-    except OSError as e:
-        raise ValueError(f"--depth: cannot read {path}: {e}") from e
-    depth_lib.check_depth_image(values, f"--depth: {path}")
-    depth_lib.warn_if_mostly_invalid(values, f"--depth: {path}")
-    if values.dtype == np.uint16:
-        return values
-    if values.min(initial=0) < 0 or values.max(initial=0) > np.iinfo(np.uint16).max:
-        raise ValueError(f"--depth: {path} values lie outside the uint16 range")
-    return values.astype(np.uint16)
+        return image_files.read_depth(path, scale_hint="--depth-scale")
+    except image_files.ImageFileError as e:
+        raise UserError(f"--depth: {e}") from e
 
 
 def draw(rgb: np.ndarray, prediction: Prediction, path: str | Path) -> None:

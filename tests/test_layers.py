@@ -22,6 +22,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
         (
             "sp_jax.errors",
             "sp_jax.files",
+            "sp_jax.image_files",
             "sp_jax.geometry",
             "sp_jax.points",
             "sp_jax.depth",

@@ -263,7 +263,7 @@ def test_model_predict_on_a_real_frame(model_dir, tum):
     [
         (["--intrinsics", "525,525,319.5"], "argument --intrinsics: expected fx,fy,cx,cy"),
         (["--depth", str(RGBD / "TUM_color.png")], "--depth: .* has image mode 'RGB'"),
-        (["--depth", str(RGBD / "missing.png")], "--depth: cannot read"),
+        (["--depth", str(RGBD / "missing.png")], "--depth: .*missing.png: cannot read depth"),
         (["--depth-scale", "-1"], "--depth-scale: must be a positive"),
         (["--intrinsics=-525,525,319.5,239.5"], "--intrinsics: focal lengths must be positive"),
     ],

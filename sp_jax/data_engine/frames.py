@@ -1,20 +1,22 @@
 """Frames and QA pairs: the data engine's unit of input (one RGB-D image) and of output (one query on it).
 
-Also the file readers every external source shares: images, uint16 depth maps, intrinsics files and masks given as
-PNG or COCO run-length encoding. Each raises `InputError(reason, message)` with one of `report`'s named reasons.
+Also the file readers every external source shares: images, uint16 depth maps and masks (`sp_jax.image_files`, its
+errors mapped to reasons), intrinsics files and COCO run-length-encoded masks. Each raises `InputError(reason,
+message)` with one of `report`'s named reasons.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
-from sp_jax import depth as depth_lib
+from sp_jax import image_files
 from sp_jax.data_engine import report as rep
 from sp_jax.errors import UserError
 
@@ -105,47 +107,33 @@ def rle_decode(rle: Any, where: str) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------------- file I/O
 
 
+@contextlib.contextmanager
+def _with_reason() -> Iterator[None]:
+    """`image_files.ImageFileError` -> InputError: UNREADABLE when the file cannot be decoded, BAD_FIELD otherwise."""
+    try:
+        yield
+    except image_files.ImageFileError as e:
+        raise InputError(rep.UNREADABLE if e.unreadable else rep.BAD_FIELD, str(e)) from e
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """uint8 [H, W, 3]."""
-    try:
-        with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
-    except (OSError, ValueError) as e:
-        raise InputError(rep.UNREADABLE, f"{path}: cannot read image ({e})") from e
+    with _with_reason():
+        return image_files.read_rgb(path)
 
 
 def read_depth(path: Path, scale_mm: float = 1.0) -> np.ndarray:
     """A single-channel 16-bit depth PNG -> uint16 [H, W] mm (value · `scale_mm`, rounded; 0 stays invalid).
 
     An 8-bit image is refused (it cannot hold millimetres: 255 mm at most); a map with almost no valid pixel warns."""
-    try:
-        with Image.open(path) as im:
-            raw = np.asarray(im)
-    except (OSError, ValueError) as e:
-        raise InputError(rep.UNREADABLE, f"{path}: cannot read depth ({e})") from e
-    if raw.ndim != 2:
-        raise InputError(rep.BAD_FIELD, f"{path}: depth must be a single-channel image, got shape {raw.shape}")
-    try:
-        depth_lib.check_depth_image(raw, str(path), "depth_scale_mm")
-    except ValueError as e:
-        raise InputError(rep.BAD_FIELD, str(e)) from e
-    mm = np.rint(raw.astype(np.float64) * scale_mm)
-    if mm.min(initial=0) < 0 or mm.max(initial=0) > 65535:
-        raise InputError(rep.BAD_FIELD, f"{path}: depth · {scale_mm} leaves the uint16 millimetre range")
-    mm = mm.astype(np.uint16)
-    depth_lib.warn_if_mostly_invalid(mm, str(path))
-    return mm
+    with _with_reason():
+        return image_files.read_depth(path, scale_mm, scale_hint="depth_scale_mm")
 
 
 def read_mask(path: Path, threshold: float = 0.5) -> np.ndarray:
     """A mask image -> bool [H, W]: value / (255 or 65535 for 16-bit) > `threshold`."""
-    try:
-        with Image.open(path) as im:
-            raw = np.asarray(im if im.mode in ("1", "L", "I;16", "I") else im.convert("L"))
-    except (OSError, ValueError) as e:
-        raise InputError(rep.UNREADABLE, f"{path}: cannot read mask ({e})") from e
-    full = 65535.0 if raw.dtype != np.uint8 and raw.dtype != bool else 255.0
-    return raw if raw.dtype == bool else raw.astype(np.float64) / full > threshold
+    with _with_reason():
+        return image_files.read_mask(path, threshold)
 
 
 def parse_intrinsics(value: Any, where: str) -> tuple[float, float, float, float]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from sp_jax import depth as depth_lib
-from sp_jax import geometry
+from sp_jax import geometry, image_files
 from sp_jax.errors import UserError
 
 TOUCHABLE_CATEGORIES = ("OAP", "OAR", "SAL")  # RoboAfford-Eval's; other names are allowed and reported as given
@@ -31,7 +30,7 @@ AIR_CATEGORY = {  # metrics category of each subtype (paper Table: direction, be
 }
 DISTANCE_SUBTYPES = ("direction_offset", "body_length", "between_offset")
 _DIRECTION_SUBTYPES = ("direction", "direction_offset", "body_length")
-MASK_THRESHOLD = 127  # mask pixel value > 127 is valid
+MASK_THRESHOLD = 0.5  # a mask pixel is valid when value / 255 > 0.5 (65535 for 16-bit): > 127 in {0, 255} masks
 # How a touchable (u, v) reads its mask pixel (sp_jax.eval.metrics.PIXEL_RULES): "floor" is the project's rule,
 # "roboafford" RoboAfford-Eval's official one (round of the normalised point; docs/evaluation.md).
 PIXEL_RULES = ("floor", "roboafford")
@@ -316,7 +315,13 @@ def save_depth(path: str | Path, depth_mm: np.ndarray) -> None:
 # Lazily read arrays.
 
 
-def _check_size(array: np.ndarray, q: Query, field: str, path: Path) -> np.ndarray:
+def _read(read: Callable[..., np.ndarray], q: Query, field: str, *args: Any) -> np.ndarray:
+    """`read(path, *args)` of the query's `field`, of the query's image size; BenchError naming line and field."""
+    path = getattr(q, field)
+    try:
+        array = read(path, *args)
+    except image_files.ImageFileError as e:
+        raise BenchError(f"{q.where}: field {field!r}: {e}") from e
     w, h = q.image_size
     if array.shape[:2] != (h, w):
         raise BenchError(
@@ -327,30 +332,14 @@ def _check_size(array: np.ndarray, q: Query, field: str, path: Path) -> np.ndarr
 
 def load_image(q: Query) -> np.ndarray:
     """uint8 `[H, W, 3]` RGB of the query's image."""
-    with Image.open(q.image) as im:
-        return _check_size(np.asarray(im.convert("RGB")), q, "image", q.image)
+    return _read(image_files.read_rgb, q, "image")
 
 
 def load_mask(q: Query) -> np.ndarray:
-    """bool `[H, W]`: pixel value > 127 (grayscale; colour masks are converted to luminance first)."""
-    with Image.open(q.mask) as im:
-        array = np.asarray(im if im.mode in ("L", "I;16", "I", "1") else im.convert("L"))
-    if array.dtype == bool:
-        return _check_size(array, q, "mask", q.mask)
-    return _check_size(array > MASK_THRESHOLD, q, "mask", q.mask)
+    """bool `[H, W]`: value / 255 > 0.5, i.e. > 127 (grayscale; colour masks are converted to luminance first)."""
+    return _read(image_files.read_mask, q, "mask", MASK_THRESHOLD)
 
 
 def load_depth(q: Query, field: str = "depth_ref") -> np.ndarray:
     """uint16 `[H, W]` millimetres (0 = invalid) of `field` (depth_ref or depth)."""
-    path = getattr(q, field)
-    with Image.open(path) as im:
-        array = np.asarray(im)
-    if array.ndim != 2 or array.dtype.kind not in "ui":
-        raise BenchError(f"{q.where}: field {field!r}: {path} must be a single-channel 16-bit PNG (mm), got {im.mode}")
-    try:
-        depth_lib.check_depth_image(array, f"{q.where}: field {field!r}: {path}", "a bench of millimetres")
-    except ValueError as e:
-        raise BenchError(str(e)) from e
-    if array.min(initial=0) < 0 or array.max(initial=0) > 65535:
-        raise BenchError(f"{q.where}: field {field!r}: {path} has values outside uint16")
-    return _check_size(array.astype(np.uint16), q, field, path)
+    return _read(image_files.read_depth, q, field, 1.0, "a bench of millimetres")
