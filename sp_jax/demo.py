@@ -32,15 +32,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import jax
 import ml_collections
 import numpy as np
 
+from sp_jax import sharding
+from sp_jax.configs.common import model_config_from
+from sp_jax.data_engine import cli as data_cli
 from sp_jax.errors import UserError
 from sp_jax.eval import bench as bench_lib
+from sp_jax.eval import grounding
 from sp_jax.eval import metrics as metrics_lib
 from sp_jax.eval import report as report_lib
+from sp_jax.eval import run as run_lib
 from sp_jax.eval.bench import Query
+from sp_jax.generate import SamplingConfig
+from sp_jax.hf import checkpoint
+from sp_jax.input_pipeline.processor import ProcessorConfig
+from sp_jax.models import model as model_lib
 from sp_jax.train.cli import load_config
+from sp_jax.train.trainer import train
 
 # (section, key path, label, higher is better): the numbers the trained model must beat the baseline on.
 HEADLINE: tuple[tuple[str, str, str, bool], ...] = (
@@ -78,7 +89,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def build_data(args: argparse.Namespace, image_size: int, out: Path) -> Path:
     """`sp-jax data synth` into `out` (skipped when `out` already holds the same build); returns the TFDS folder."""
-    from sp_jax.data_engine import cli as data_cli  # noqa: PLC0415
 
     spec = {"scenes": args.scenes, "bench_scenes": args.bench_scenes, "seed": args.data_seed, "size": image_size}
     marker = out / "demo_data.json"
@@ -106,8 +116,6 @@ def stage_config(config: ml_collections.ConfigDict, stage: int, init_from: Path 
 def train_variant(config: ml_collections.ConfigDict, vdir: Path, queries: Sequence[Query]) -> tuple[Any, int]:
     """Stage 1 (depth variants only) then stage 2; returns (final params, final step of stage 2). Every
     `train.eval_every` steps the held-out curves (`curves_hook`) join the stage's metrics.jsonl."""
-    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
-    from sp_jax.train.trainer import train  # noqa: PLC0415
 
     hooks = (curves_hook(config, queries),) if config.train.eval_every else ()
     init_from = None
@@ -130,8 +138,6 @@ def curves_hook(config: ml_collections.ConfigDict, queries: Sequence[Query]) -> 
     accuracy with their own images, the loss with another scene's (image dependence), and the rms of the image /
     depth features entering the LM vs the text embeddings (`sp_jax.eval.grounding`), as `heldout/...` and
     `features/...` metrics. The batches are built once; each call is forward passes only."""
-    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
-    from sp_jax.eval import grounding  # noqa: PLC0415
 
     model_config = model_config_from(config)
     pairs = grounding.paired_batches(model_config, queries, processor_config(config))
@@ -148,12 +154,6 @@ def curves_hook(config: ml_collections.ConfigDict, queries: Sequence[Query]) -> 
 def probe_of(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, queries: Sequence[Query]) -> dict:
     """`sp_jax.eval.grounding.location_probe` on the bench images, at the random init and with the trained
     parameters (cached per step in `vdir/eval/probe.json`)."""
-    import jax  # noqa: PLC0415
-
-    from sp_jax import sharding  # noqa: PLC0415
-    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
-    from sp_jax.eval import grounding  # noqa: PLC0415
-    from sp_jax.models import model as model_lib  # noqa: PLC0415
 
     path = vdir / "eval" / "probe.json"
     if path.exists() and (done := json.loads(path.read_text())).get("step") == step:
@@ -183,10 +183,6 @@ def _check_preempted(result: Any) -> Any:
 
 def evaluate_variant(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, bench: Path, args) -> None:
     """Export the model, then generate (greedy, batched) on the bench unless this step's predictions exist."""
-    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
-    from sp_jax.eval import run as run_lib  # noqa: PLC0415
-    from sp_jax.generate import SamplingConfig  # noqa: PLC0415
-    from sp_jax.hf import checkpoint  # noqa: PLC0415
 
     marker = vdir / "eval" / "done.json"
     if marker.exists() and json.loads(marker.read_text()).get("step") == step:
@@ -206,7 +202,6 @@ def evaluate_variant(config: ml_collections.ConfigDict, params: Any, step: int, 
 
 def processor_config(config: ml_collections.ConfigDict) -> Any:
     """The bench images at the training size and length (the synthetic data is rendered at it: nothing is resized)."""
-    from sp_jax.input_pipeline.processor import ProcessorConfig  # noqa: PLC0415
 
     return ProcessorConfig.for_training(config.data)
 
@@ -215,8 +210,6 @@ def image_dependence_of(
     config: ml_collections.ConfigDict, params: Any, step: int, vdir: Path, queries: Sequence[Query]
 ) -> dict:
     """`sp_jax.eval.grounding.image_dependence` on the bench (cached per step in `vdir/eval/image_dependence.json`)."""
-    from sp_jax.configs.common import model_config_from  # noqa: PLC0415
-    from sp_jax.eval import grounding  # noqa: PLC0415
 
     path = vdir / "eval" / "image_dependence.json"
     if path.exists() and (done := json.loads(path.read_text())).get("step") == step:
@@ -234,9 +227,8 @@ def image_dependence_of(
 
 def baseline_text(q: Query) -> str:
     """The trivial answer: the image centre at the median of the query's valid input depth pixels."""
-    from sp_jax.eval.run import model_input  # noqa: PLC0415
 
-    depth = model_input(q).depth_mm
+    depth = run_lib.model_input(q).depth_mm
     valid = depth[depth > 0] if depth is not None else np.zeros(0)
     z = int(round(float(np.median(valid)))) if valid.size else 0
     return f"[(500, 500, {z})]"
@@ -343,7 +335,7 @@ def plot_curves(variants: Sequence[str], workdir: Path, fig_dir: Path) -> list[s
     """`loss.png` (training loss and held-out answer CE with own / other images), `accuracy.png` (token accuracy),
     `dependence.png` (the held-out image-dependence gap) and `norms.png` (per-group gradient norms); returns the
     file names written."""
-    import matplotlib  # noqa: PLC0415  (only the report draws)
+    import matplotlib  # noqa: PLC0415  (heavy and only the report draws: loaded when a report is written)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
@@ -436,7 +428,6 @@ def write_demo_report(
     timings: dict[str, float],
     args: argparse.Namespace,
 ) -> dict[str, Any]:
-    from sp_jax.eval import grounding  # noqa: PLC0415
 
     fig_dir = workdir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
@@ -558,7 +549,6 @@ def main(argv: list[str]) -> int:
     for n, hs in out["headline"].items():
         for label, h in hs.items():
             print(f"{n:>9} {label:<28} {_f(h['model'])} vs baseline {_f(h['baseline'])}  better: {h['better']}")
-    from sp_jax.eval import grounding  # noqa: PLC0415
 
     for n, r in dependence.items():
         print(f"{n:>9} image dependence: {grounding.summary(r)}")
