@@ -78,9 +78,13 @@ class ProcessorConfig:
 
     @classmethod
     def for_training(cls, data_config: Any) -> ProcessorConfig:
-        """The preprocessing `config.data` trains with (its fixed `image_size`, `seq_len`); the exported model folder
-        records it, and the periodic evaluation during training uses it."""
+        """The preprocessing `config.data` trains with: its fixed `image_size` (int or (H, W)), or `image_size` 0 =
+        native resolution (smart-resize between `min_pixels` and `max_pixels`); `max_length` = `seq_len`. The
+        exported model folder records it, and the periodic evaluation during training uses it."""
         size = data_config.image_size
+        if not size:
+            bounds = {k: data_config[k] for k in ("min_pixels", "max_pixels") if k in data_config}
+            return cls(image_size=None, max_length=data_config.seq_len, **bounds)
         size = (size, size) if isinstance(size, int) else tuple(size)
         return cls(image_size=size, max_length=data_config.seq_len)
 

@@ -35,9 +35,9 @@ class Batch:
     """Static-shape model inputs of B sequences of T tokens (shapes of one micro-batch; `[A, ...]` when stacked).
 
     input_ids       [B, T] int32    token ids, vision / depth pads expanded
-    attention_mask  [B, T] int32    segment ids: 1 = real token, 0 = padding (left or right)
+    attention_mask  [B, T] int32    segment ids: 1 = real token (packed rows: 1, 2, ... per sample), 0 = padding
     positions       [3, B, T] int32 M-RoPE (T, H, W) positions, 0 at padding
-    rgb             dict            vision inputs of all RGB images of the batch (`[N, ...]`, replicated)
+    rgb             dict            vision inputs of all RGB images of the batch (`[N, ...]`; packed `[B, P, ...]`)
     depth           dict | None     the same for the encoded depth images (SpatialPoint only)
     loss_mask       [B, T] float32  1 where the *next* token is supervised (the answer and its `<|im_end|>`); training
     targets         [B, T] int32    next-token ids (input_ids shifted left); training

@@ -44,6 +44,7 @@ from sp_jax.train.step import make_train_step
 # Called every `train.eval_every` steps with the state just updated; returns metrics to log (or None). The periodic
 # bench evaluation is one (`sp_jax.eval.run.periodic_eval_hook`): the caller passes it, the trainer knows no evaluation.
 Hook = Callable[[int, TrainState], dict[str, float] | None]
+PROBE_BATCHES = 4  # packed data: batches read to measure samples per row (the length of an epoch in steps)
 
 
 @dataclasses.dataclass
@@ -52,6 +53,7 @@ class Data:
 
     iterator: Iterator[Batch]
     num_records: int
+    samples_per_row: float = 1.0  # packed batches: mean samples per row (an epoch is num_records / this rows)
 
 
 @dataclasses.dataclass
@@ -78,28 +80,40 @@ def maybe_initialize_distributed() -> None:
 def pipeline_data(config: ml_collections.ConfigDict, model_cfg: ModelConfig, micro_batch: int) -> Data:
     """The grain pipeline of `config.data` for this process (`micro_batch` sequences per host batch)."""
     it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch)
-    return Data(iterator=it, num_records=n)
+    if not config.data.get("packing", False):
+        return Data(iterator=it, num_records=n)
+    # Packed: how many samples a row holds, measured on the first batches of a separate iterator (same seed: the same
+    # estimate on every run and resume), gives the length of an epoch in steps.
+    probe_config = config.data.copy_and_resolve_references()
+    probe_config.num_workers = 0
+    probe, _ = pipeline.make_iterator(probe_config, model_cfg, batch_size=micro_batch)
+    probe_batches = [next(probe) for _ in range(PROBE_BATCHES)]
+    rows = sum(b.input_ids.shape[0] for b in probe_batches)
+    samples = sum(metrics.sample_count(b) for b in probe_batches)
+    return Data(iterator=it, num_records=n, samples_per_row=samples / rows)
 
 
-def stage_steps(config: ml_collections.ConfigDict, num_records: int) -> int:
+def stage_steps(config: ml_collections.ConfigDict, num_records: int, samples_per_row: float = 1.0) -> int:
     s = config[f"stage{config.train.stage}"]
     if s.num_steps > 0:
         return int(s.num_steps)
-    return max(1, math.ceil(s.epochs * num_records / config.train.batch_size))
+    return max(1, math.ceil(s.epochs * num_records / (config.train.batch_size * samples_per_row)))
 
 
 def check_lengths(micro: Batch, config: ml_collections.ConfigDict) -> None:
-    """Host-side checks the jitted step cannot make: static length and supervised positions per row."""
+    """Host-side checks the jitted step cannot make: static length and supervised positions per sample (per segment
+    of a row: a packed row holds several samples)."""
     seq_len, k = config.data.seq_len, config.data.max_answer_tokens
     if micro.input_ids.shape[1] != seq_len:
         raise UserError(f"batch sequence length {micro.input_ids.shape[1]} != config.data.seq_len {seq_len}")
-    counts = (np.asarray(micro.loss_mask) > 0).sum(axis=1)
-    if counts.max(initial=0) > k:
-        row = int(counts.argmax())
-        raise UserError(
-            f"row {row} has {int(counts[row])} supervised tokens > config.data.max_answer_tokens {k} "
-            "(raise --config.data.max_answer_tokens)"
-        )
+    segments, supervised = np.asarray(micro.attention_mask), np.asarray(micro.loss_mask) > 0
+    for row in range(segments.shape[0]):
+        counts = np.bincount(segments[row][supervised[row]], minlength=1)
+        if counts.max() > k:
+            raise UserError(
+                f"row {row} has {int(counts.max())} supervised tokens > config.data.max_answer_tokens {k} "
+                f"(its sample {int(counts.argmax())}; raise --config.data.max_answer_tokens)"
+            )
 
 
 def _positive_int(config: ml_collections.ConfigDict, key: str) -> int:
@@ -160,13 +174,7 @@ class _StepLog:
         tc = config.train
         self.log_every, self.total, self.writer, self.bar, self.ckpt = tc.log_every, total, writer, bar, ckpt
         self.peak = metrics.device_peak_flops(tc.peak_flops) * jax.device_count()
-        self.flops = functools.partial(
-            metrics.train_flops_per_step,
-            model_cfg,
-            tc.batch_size,
-            config.data.seq_len,
-            patches_per_image=(config.data.image_size // model_cfg.vision.patch_size) ** 2,
-        )
+        self.flops = functools.partial(metrics.train_flops_per_step, model_cfg, tc.batch_size, config.data.seq_len)
         self.history: list[dict[str, float]] = []
         self.pending: tuple[int, dict, dict] | None = None  # (step, device metrics, host stats)
         self.last_done = time.perf_counter()
@@ -194,8 +202,10 @@ class _StepLog:
         m.update(
             step_time=dt,
             tokens_per_s=host["tokens"] / dt,
-            mfu=self.flops(m["tokens"]) / dt / self.peak,
+            mfu=self.flops(m["tokens"], host["image_patches"]) / dt / self.peak,
             batch_crc32=host["crc32"],
+            token_utilisation=host["token_utilisation"],
+            patch_utilisation=host["patch_utilisation"],
         )
         m["lr"] = next(v for k, v in m.items() if k.startswith("lr/"))
         if step % self.log_every == 0 or step == self.total:
@@ -240,7 +250,7 @@ def train(
     model_cfg = model_config_from(config)
     model = model or build_model(model_cfg)
     data = data or pipeline_data(config, model_cfg, micro)
-    total = stage_steps(config, data.num_records)
+    total = stage_steps(config, data.num_records, data.samples_per_row)
     mesh = sharding.make_mesh(**config.mesh)
     layout = state_layout(model.init, mesh, config.optim, config[f"stage{stage}"].groups, total, tc.seed)
     lead = jax.process_index() == 0
@@ -266,8 +276,11 @@ def train(
                     step_fn = make_train_step(model, layout, batch_sh, tc.logits_chunk)
                 global_batch = jax.tree.map(jax.make_array_from_process_local_data, batch_sh, batch)
                 host = {
-                    "tokens": float(batch.attention_mask.sum()) * jax.process_count(),
+                    "tokens": float((batch.attention_mask != 0).sum()) * jax.process_count(),
                     "crc32": zlib.crc32(np.ascontiguousarray(batch.input_ids).tobytes()),
+                    # every process's share is taken to look like this one's (list repetition)
+                    "image_patches": metrics.image_patches(batch) * jax.process_count(),
+                    **metrics.utilisation(batch),
                 }
                 state, device_metrics = step_fn(state, global_batch)
                 log.dispatched(step, device_metrics, host)
