@@ -166,7 +166,8 @@ def main(argv: list[str] | None = None) -> None:
     batch = abstract_batch(cfg, accum, micro, seq_len, image_size)
     patches = (image_size // cfg.vision.patch_size) ** 2
     tokens = accum * micro * seq_len
-    flops = metrics.train_flops_per_step(cfg, accum * micro, seq_len, accum * micro * answer, patches)
+    images = accum * micro * (2 if cfg.depth.enabled else 1)  # one RGB (+ one depth) image per sample
+    flops = metrics.train_flops_per_step(cfg, accum * micro, seq_len, accum * micro * answer, [patches] * images)
     result: dict = {
         "model": "tiny" if args.tiny else "spatialpoint_4b (configs/spatialpoint_4b.py)",
         "param_count": sum(

@@ -89,6 +89,25 @@ def load_folder(
     return config, params, json.loads(gen_file.read_text()) if gen_file.exists() else None
 
 
+def request_batch(
+    processor: Processor,
+    requests: Sequence[Request],
+    padding_side: str = "left",
+    pad_to_length: int | None = None,
+    pad_patches_to: int | None = None,
+) -> Batch:
+    """Requests → a Batch through `processor` (prompts, or prompt + answer where `Request.answer` is set): the one
+    batching path of inference, also used without parameters (the image-dependence check's teacher-forced batches).
+    Shapes default to buckets. Depth goes to the model only when its config has a depth input."""
+    p = processor
+    examples = [
+        p(r.rgb, r.depth_mm if p.depth_enabled else None, r.instruction, r.answer, r.intrinsics) for r in requests
+    ]
+    length = pad_to_length or bucket(max(len(e["input_ids"]) for e in examples))
+    patches = pad_patches_to or bucket(sum(len(e["rgb"]["pixel_values"]) for e in examples))
+    return collate(examples, p.model_config.vision, length, patches, padding_side, pad_token_id=p.pad_id)
+
+
 class Sampler:
     """Processor + parameters + compiled programs of one model.
 
@@ -154,13 +173,7 @@ class Sampler:
 
         Depth goes to the model only when its config has a depth input; an RGB-only model ignores a request's depth.
         """
-        p = self.processor
-        examples = [
-            p(r.rgb, r.depth_mm if p.depth_enabled else None, r.instruction, r.answer, r.intrinsics) for r in requests
-        ]
-        length = pad_to_length or bucket(max(len(e["input_ids"]) for e in examples))
-        patches = pad_patches_to or bucket(sum(len(e["rgb"]["pixel_values"]) for e in examples))
-        return collate(examples, self.config.vision, length, patches, padding_side, pad_token_id=p.pad_id)
+        return request_batch(self.processor, requests, padding_side, pad_to_length, pad_patches_to)
 
     def _put(self, batch: Batch) -> Batch:
         if self.mesh is None:

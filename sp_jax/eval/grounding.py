@@ -30,6 +30,7 @@ from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.models import model as model_lib
 from sp_jax.models.adapter import build_model
 from sp_jax.models.batch import Batch
+from sp_jax.sampler import Request, request_batch
 from sp_jax.train.loss import loss_sums
 
 
@@ -57,26 +58,22 @@ def paired_batches(
     processor = processor_lib.Processor(model_config, processor_config)
     h, w = processor_config.image_size
     patches = (h // model_config.vision.patch_size) * (w // model_config.vision.patch_size)
-    depth_on = model_config.depth.enabled
     inputs = [model_input(q) for q in queries]
 
-    def example(i: int, image_of: int) -> dict[str, Any]:
+    def request(i: int, image_of: int) -> Request:
         q, img = queries[i], inputs[image_of]
         if q.answer is None:
             raise ValueError(f"bench query {q.id!r}: no reference answer to score the image dependence with")
-        return processor(img.rgb, img.depth_mm if depth_on else None, q.question, q.answer, img.intrinsics)
+        return Request(img.rgb, img.depth_mm, q.question, img.intrinsics, q.answer)
 
-    def collate(examples: list[dict[str, Any]]) -> Batch:
-        return processor_lib.collate(
-            examples, model_config.vision, processor_config.max_length, len(examples) * patches, "right",
-            pad_token_id=processor.pad_id,
-        )  # fmt: skip
+    def collate(requests: list[Request]) -> Batch:
+        return request_batch(processor, requests, "right", processor_config.max_length, len(requests) * patches)
 
     others = other_image_index(queries)
     pairs = []
     for start in range(0, len(queries), batch_size):
         idx = range(start, min(start + batch_size, len(queries)))
-        pairs.append((collate([example(i, i) for i in idx]), collate([example(i, others[i]) for i in idx])))
+        pairs.append((collate([request(i, i) for i in idx]), collate([request(i, others[i]) for i in idx])))
     return pairs
 
 
