@@ -16,11 +16,13 @@ together), both over the first `--batches` batches; `real_tokens_per_s` = real (
 over the median time of one pass of the jitted train step's gradient computation (`sp_jax.train.step.
 accumulated_grads`: forward, backward and the chunked loss; the optimiser update is the same in both modes) over
 them; `samples_per_s` likewise; `ratio_real_tokens_per_s` = packed / padded, paired over interleaved runs. The model
-is the mini config (`configs/mini.py`, SpatialPoint with a dual depth tower). `load_avg_1m_before` / `_after`: the
-machine's 1-minute load around the run (count only runs that start below 1).
+is the mini config (`configs/mini.py`, SpatialPoint with a dual depth tower). The load gate is the other benches'
+(`common.BenchRun`): it refuses to time when the 1-minute load at start is above 1 unless `--allow-busy` (the JSON
+is then flagged `busy`), and records the load before and after.
 
     python bench/packing.py                      # a few minutes on 2 CPU cores
     python bench/packing.py --scale 0.5 --scenes 2
+    python bench/packing.py --allow-busy         # on a busy machine: flagged, not a measurement
 """
 
 from __future__ import annotations
@@ -82,13 +84,14 @@ def run(args: argparse.Namespace) -> dict:
     from sp_jax.train import metrics  # noqa: PLC0415
     from sp_jax.train import step as st  # noqa: PLC0415
 
-    load_before = common.loadavg()
     real = real_frame_sizes(args.rgbd)
     scaled = lambda hw: (max(32, round(hw[0] * args.scale)), max(32, round(hw[1] * args.scale)))
     sizes = sorted({scaled(s) for s in (*SYNTHETIC_SIZES, *real)})
     records = records_for(sizes, args.scenes)
     common.log(f"{len(records)} records at sizes {sizes}")
     cfg = config_common.model_config_from(mini.get_config())
+    if args.attention_block:
+        cfg = cfg.replace(runtime={"attention_block": args.attention_block})
     factor = cfg.vision.patch_size * cfg.vision.spatial_merge_size
     side = max(factor, round(args.image_size * args.scale / factor) * factor)
     area = args.scale**2
@@ -139,14 +142,12 @@ def run(args: argparse.Namespace) -> dict:
 
     times = common.timeit_interleaved({n: pass_over(n) for n in stacked}, warmup=1, repeats=args.repeats)
     out = {
-        "bench": "packing",
-        "machine": common.machine_info(),
-        "load_avg_1m_before": load_before[0] if load_before else None,
         "records": len(records),
         "frame_sizes_hw": [list(s) for s in sizes],
         "real_frame_sizes_hw": [list(s) for s in real],
         "scale": args.scale,
         "model": "configs/mini.py (SpatialPoint, dual depth tower), float32",
+        "attention_block": cfg.runtime.attention_block,
         "modes": {},
     }
     for name, batches in (("padded", padded), ("packed", packed)):
@@ -171,8 +172,6 @@ def run(args: argparse.Namespace) -> dict:
         common.paired_ratio(times["padded"], times["packed"]) * real_tokens["packed"] / real_tokens["padded"]
     )
     out["targets"] = {"utilisation": 0.9, "ratio_real_tokens_per_s": 1.5}
-    load_after = common.loadavg()
-    out["load_avg_1m_after"] = load_after[0] if load_after else None
     return out
 
 
@@ -189,10 +188,13 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=4, help="batches per mode (utilisation and timing)")
     parser.add_argument("--repeats", type=int, default=5, help="timed passes per mode (interleaved)")
     parser.add_argument("--logits-chunk", type=int, default=64)
+    parser.add_argument("--attention-block", type=int, default=0, help="model.runtime.attention_block (0: default)")
+    common.add_common_args(parser)
     args = parser.parse_args()
+    bench = common.BenchRun("packing", args.allow_busy)
     with contextlib.redirect_stdout(sys.stderr):  # TFDS / grain progress goes to stderr
         out = run(args)
-    common.emit(out)
+    bench.finish(out)
 
 
 if __name__ == "__main__":

@@ -6,10 +6,12 @@ mesh and remat policy. Prints one JSON object.
     python bench/scale.py --tiny                            # the bench's tiny config (smoke test)
 
 The model is `configs/spatialpoint_4b.py` (Qwen3-VL-4B-Instruct from ../shared/reference/qwen3vl_4b_instruct + the
-dual depth tower, bf16 compute, f32 master weights, scan over layers) and its batch: `train.batch_size` 64 in
-`grad_accum` 2 micro-batches of 32 x `seq_len` 1024, one 448x448 RGB and one depth image per sample. Nothing is
-materialised: the state and the batch are `jax.ShapeDtypeStruct`s with their shardings (`jax.eval_shape` for the
-state), and `jit(...).lower(...).compile()` gives XLA's `memory_analysis` per device:
+dual depth tower, bf16 compute, f32 master weights, scan over layers) and its batch: `train.batch_size` rows in
+`grad_accum` micro-batches. Packed (the config's default): rows of `seq_len` tokens and `patches_per_row` patches per
+tower at native resolution, costed as filled with 640x480 frames (1200 patches each: 5 samples per 4096-token row,
+16 rows = 80 samples per step); with a fixed `data.image_size`: one sample and one square RGB + depth image per row.
+Nothing is materialised: the state and the batch are `jax.ShapeDtypeStruct`s with their shardings (`jax.eval_shape`
+for the state), and `jit(...).lower(...).compile()` gives XLA's `memory_analysis` per device:
 
 - `params_bytes`, `opt_state_bytes`: the device-0 shards of the parameters and AdamW moments (exact, from the
   shardings; the same numbers as bench/sharding_memory.py);
@@ -48,28 +50,32 @@ MESHES = {
     "data2_fsdp4": {"data": 2, "fsdp": 4, "tensor": 1},
 }
 REMAT = ("none", "full", "dots")
+# Packed native resolution (`data.image_size` 0): the rows are costed as filled with 640x480 frames (smart-resized,
+# 1200 patches per tower at the 4B preprocessor's bounds), the frame the 4B config sizes its patch budget by.
+PACKED_FRAME_HW = (480, 640)
+FACTOR = 32  # Qwen3-VL: patch_size 16 x spatial_merge_size 2, the multiple smart-resize rounds to
 GIB = 2**30
 BUDGETS_GIB = (16, 32, 80)
 
 
-def abstract_batch(cfg, accum: int, micro: int, seq_len: int, image_size: int):
-    """ShapeDtypeStructs of the `[A, ...]` stacked `Batch`: `accum` micro-batches of `micro` samples, one image (and
-    one depth image when depth is on) of `image_size`² per sample."""
+def abstract_batch(cfg, accum: int, micro: int, seq_len: int, patch_slots: tuple[int, ...]):
+    """ShapeDtypeStructs of the `[A, ...]` stacked `Batch` of `accum` micro-batches of `micro` rows, with the patch
+    slots of each tower (and of the depth tower when depth is on) `patch_slots`: `(N,)` for an unpacked batch (all
+    images of the micro-batch in one list), `(micro, P)` for packed rows of P patches each."""
     import jax  # noqa: PLC0415
     import jax.numpy as jnp  # noqa: PLC0415
 
     from sp_jax.models.batch import Batch  # noqa: PLC0415
 
     s = jax.ShapeDtypeStruct
-    patches = micro * (image_size // cfg.vision.patch_size) ** 2
 
     def images() -> dict:
         return {
-            "pixel_values": s((accum, patches, cfg.vision.patch_dim), jnp.float32),
-            "positions": s((accum, patches, 2), jnp.int32),
-            "pos_embed_index": s((accum, patches, 4), jnp.int32),
-            "pos_embed_weight": s((accum, patches, 4), jnp.float32),
-            "segment_ids": s((accum, patches), jnp.int32),
+            "pixel_values": s((accum, *patch_slots, cfg.vision.patch_dim), jnp.float32),
+            "positions": s((accum, *patch_slots, 2), jnp.int32),
+            "pos_embed_index": s((accum, *patch_slots, 4), jnp.int32),
+            "pos_embed_weight": s((accum, *patch_slots, 4), jnp.float32),
+            "segment_ids": s((accum, *patch_slots), jnp.int32),
         }
 
     tokens = (accum, micro, seq_len)
@@ -145,6 +151,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from sp_jax.configs import spatialpoint_4b  # noqa: PLC0415
     from sp_jax.configs.common import model_config_from  # noqa: PLC0415
+    from sp_jax.input_pipeline.processor import smart_resize  # noqa: PLC0415
     from sp_jax.models.config import ModelConfig  # noqa: PLC0415
     from sp_jax.models.model import init_params  # noqa: PLC0415
     from sp_jax.train import metrics  # noqa: PLC0415
@@ -154,20 +161,34 @@ def main(argv: list[str] | None = None) -> None:
     c = spatialpoint_4b.get_config()
     if args.tiny:
         cfg = common.baseline_config(tiny=True).replace(runtime={"dtype": "bfloat16"})
-        accum, micro, seq_len, image_size, answer = 1, 8, 32, 32, 8
+        accum, micro, seq_len, answer = 1, 8, 32, 8
+        packed, image_hw, patches_per_row = False, (32, 32), 0
     else:
         four_b = ModelConfig.from_json(FOUR_B_DIR)
         cfg = model_config_from(c)
         # The 4B architecture from the reference config.json, the runtime and depth switches from the recipe.
         cfg = four_b.replace(runtime=cfg.runtime, depth=cfg.depth)
         accum = c.train.grad_accum
-        micro, seq_len = c.train.batch_size // accum, c.data.seq_len
-        image_size, answer = c.data.image_size, c.data.max_answer_tokens
-    batch = abstract_batch(cfg, accum, micro, seq_len, image_size)
-    patches = (image_size // cfg.vision.patch_size) ** 2
+        micro, seq_len, answer = c.train.batch_size // accum, c.data.seq_len, c.data.max_answer_tokens
+        packed, patches_per_row = bool(c.data.packing), c.data.patches_per_row
+        size = c.data.image_size
+        image_hw = (
+            (size, size) if size else smart_resize(*PACKED_FRAME_HW, FACTOR, c.data.min_pixels, c.data.max_pixels)
+        )
+    patches = (image_hw[0] // cfg.vision.patch_size) * (image_hw[1] // cfg.vision.patch_size)
+    if packed:
+        # Rows of `seq_len` tokens and `patches_per_row` patches per tower, filled with frames of PACKED_FRAME_HW
+        # (native resolution) as far as the patch budget goes; unpacked: one fixed-size image per sample.
+        samples_per_row = patches_per_row // patches
+        if samples_per_row < 1:
+            raise SystemExit(f"data.patches_per_row = {patches_per_row} holds no {image_hw} image ({patches} patches)")
+        slots, samples = (micro, patches_per_row), accum * micro * samples_per_row
+    else:
+        samples_per_row, slots, samples = 1, (micro * patches,), accum * micro
+    batch = abstract_batch(cfg, accum, micro, seq_len, slots)
     tokens = accum * micro * seq_len
-    images = accum * micro * (2 if cfg.depth.enabled else 1)  # one RGB (+ one depth) image per sample
-    flops = metrics.train_flops_per_step(cfg, accum * micro, seq_len, accum * micro * answer, [patches] * images)
+    images = samples * (2 if cfg.depth.enabled else 1)  # one RGB (+ one depth) image per sample
+    flops = metrics.train_flops_per_step(cfg, accum * micro, seq_len, samples * answer, [patches] * images)
     result: dict = {
         "model": "tiny" if args.tiny else "spatialpoint_4b (configs/spatialpoint_4b.py)",
         "param_count": sum(
@@ -179,8 +200,12 @@ def main(argv: list[str] | None = None) -> None:
             "grad_accum": accum,
             "micro_batch": micro,
             "seq_len": seq_len,
-            "image_size": image_size,
+            "packing": packed,
+            "image_hw": list(image_hw),
             "patches_per_image": patches,
+            "patches_per_row": patches_per_row if packed else None,
+            "samples_per_row": samples_per_row,
+            "samples": samples,
             "images_per_sample": 2 if cfg.depth.enabled else 1,
         },
         "tokens_per_step": tokens,

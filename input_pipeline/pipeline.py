@@ -6,7 +6,7 @@
 
 With `data.packing` (`make_packed_dataset`) images keep their native size (smart-resize) and the processed examples
 are first-fit packed into rows of `seq_len` tokens and `patches_per_row` patches (`input_pipeline.packing`) before
-batching; the rest is the same.
+batching; the workers then run the Processor only, and packing and batching follow in the main process.
 
 Sharding happens on record indices before shuffling, so the shards of different processes are disjoint and together
 cover the split (process i reads records i, i + n, i + 2n, ...; shard sizes differ by at most one). The pipeline is
@@ -132,17 +132,24 @@ def make_packed_dataset(
     shard_index: int = 0,
     shard_count: int = 1,
     num_epochs: int | None = None,
+    num_workers: int = 0,
 ) -> grain.IterDataset:
     """Packed batches of this shard of `source` (`input_pipeline.packing`): `batch_size` rows of `seq_len` tokens
     and `patches_per_row` patches per tower, each row holding as many whole samples as fit (first fit over
     `num_bins` open rows, default 4·batch_size). Images may have any size (smart-resize), so records are processed
     in their own shapes; shuffling and sharding are those of `make_dataset`.
+
+    `num_workers` > 0 processes records in grain worker processes (`mp_prefetch`, which hands them back in order);
+    packing and collation stay in this process, so the rows are those of `num_workers = 0` (packing in each worker
+    would first-fit each worker's share of the records into different rows).
     """
     vision = processor.model_config.vision
     if patches_per_row <= 0 or patches_per_row % vision.merge_unit:
         raise ValueError(f"patches_per_row = {patches_per_row}: must be a positive multiple of {vision.merge_unit}")
     ds = _records(source, batch_size, seed, shard_index, shard_count, num_epochs)
     ds = ds.map(ProcessRecord(processor, max_patches=patches_per_row)).to_iter_dataset()
+    if num_workers > 0:
+        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
     ds = packing.pack(
         ds,
         seq_len=seq_len,
@@ -213,10 +220,11 @@ def make_iterator(
             processor,
             patches_per_row=data_config.patches_per_row,
             num_bins=data_config.get("packing_bins", 0),
+            num_workers=data_config.num_workers,
             **kwargs,
         )
     else:
         ds = make_dataset(source, processor, **kwargs).to_iter_dataset()
-    if data_config.num_workers > 0:
-        ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=data_config.num_workers))
+        if data_config.num_workers > 0:
+            ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=data_config.num_workers))
     return iter(ds), len(source)

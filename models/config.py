@@ -140,6 +140,9 @@ class RuntimeConfig:
     remat_policy: RematPolicy = "none"
     dtype: str = "float32"  # compute dtype; parameters stay float32 (master weights)
     param_dtype: str = "float32"
+    # Slots per block of the segment-aware attention (models/block_attention.py) in the vision tower and in the
+    # decoder without a KV cache: blocks of different segments are skipped, so packed rows cost about their samples.
+    attention_block: int = 64
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,9 +7,12 @@ The layer stack is one `nn.scan` over `layers/` (leading `layers` axis on every 
 `runtime.scan_layers=False` the same stacked tree is sliced and applied layer by layer in Python (initialisation
 always goes through the scan, so the tree never depends on the flag).
 
-Attention masks come from segment ids [B, T] (the batch's `attention_mask`: 0 = padding, >0 = segment): a query sees
-keys of its own segment that are not padding and not in its future. With a `KVCache`, the new tokens are written at
-`cache.index` and attend over the whole cache (valid slots only), so one code path serves prefill and decoding.
+Attention follows segment ids [B, T] (the batch's `attention_mask`: 0 = padding, >0 = segment): a query sees keys
+of its own segment that are not padding and not in its future. Without a cache (training, evaluation losses, any
+packed batch) that is `block_attention.segment_attention`: block-sparse, so a packed row of short samples costs about
+the sum of its samples' squared lengths, not T². With a `KVCache`, the new tokens are written at `cache.index` and
+attend densely over the whole cache (valid slots only, `decoder_mask`), so one code path serves prefill and decoding;
+generation rows hold one sample each.
 
 DeepStack (`deepstack=(rows, features)`): `features[k]` [Nv, D] is added to the output of layer k (k < K) at the
 flattened (B*T) rows `rows` [Nv]; rows >= B*T (padded visual features) are dropped.
@@ -25,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sp_jax.models.block_attention import segment_attention
 from sp_jax.models.config import ModelConfig, TextConfig
 from sp_jax.models.layers import (
     Einsum,
@@ -106,8 +110,14 @@ class _Attention(nn.Module):
 
     @nn.compact
     def __call__(
-        self, x: Array, rope: tuple[Array, Array], mask: Array, layer_cache: tuple[Array, Array] | None, index: Array
+        self,
+        x: Array,
+        rope: tuple[Array, Array],
+        attend: dict[str, Array],
+        layer_cache: tuple[Array, Array] | None,
+        index: Array,
     ) -> tuple[Array, tuple[Array, Array] | None]:
+        """`attend`: `{"segments": [B, T]}` (block-sparse, no cache) or `{"mask": [B, 1, T, S]}` (dense, the cache)."""
         t, dtype = self.config.text, _dtype(self.config)
         d, n, k, h = t.hidden_size, t.num_attention_heads, t.num_key_value_heads, t.head_dim
         proj = lambda name, eqn, shape, axes: _proj(self.config, name, eqn, shape, axes)
@@ -122,7 +132,17 @@ class _Attention(nn.Module):
             key = jax.lax.dynamic_update_slice_in_dim(ck, key.astype(ck.dtype), index, axis=1)
             value = jax.lax.dynamic_update_slice_in_dim(cv, value.astype(cv.dtype), index, axis=1)
             layer_cache = (key, value)
-        out = attention(q, key.astype(dtype), value.astype(dtype), mask)
+        if "mask" in attend:
+            out = attention(q, key.astype(dtype), value.astype(dtype), attend["mask"])
+        else:
+            out = segment_attention(
+                q,
+                key.astype(dtype),
+                value.astype(dtype),
+                attend["segments"],
+                causal=True,
+                block=self.config.runtime.attention_block,
+            )
         out = nn.with_logical_constraint(out, ("batch", "length", "act_heads", None))
         return proj("o_proj", "BTNH,NHD->BTD", (n, h, d), ("heads", "head_dim", "embed"))(out), layer_cache
 
@@ -152,7 +172,7 @@ class _DecoderLayer(nn.Module):
         attn, layer_cache = _Attention(self.config, name="self_attn")(
             RMSNorm(t.rms_norm_eps, name="input_layernorm")(h),
             shared["rope"],
-            shared["mask"],
+            shared["attend"],
             layer_cache,
             shared["index"],
         )
@@ -215,21 +235,20 @@ class TextDecoder(nn.Module):
     ) -> tuple[Array, KVCache | None]:
         """embeds [B, T, D], positions [3, B, T], segment_ids [B, T] → (hidden [B, T, D] after the final norm, cache).
 
-        Without a cache, attention is causal within segments over the T tokens. With one, the tokens are written at
-        `cache.index` (slots index..index+T-1, which must fit in S) and the returned cache has `index + T`.
+        Without a cache, attention is causal within segments over the T tokens (block-sparse). With one, the tokens are
+        written at `cache.index` (slots index..index+T-1, which must fit in S) and the returned cache has `index + T`.
         """
-        b, n, _ = embeds.shape
-        slots = jnp.arange(n, dtype=jnp.int32)
+        n = embeds.shape[1]
         if cache is None:
-            mask, index, kv = decoder_mask(segment_ids, segment_ids, slots, slots), jnp.zeros((), jnp.int32), None
+            attend, index, kv = {"segments": segment_ids}, jnp.zeros((), jnp.int32), None
         else:
             kv_segments = jax.lax.dynamic_update_slice_in_dim(
                 cache.segment_ids, segment_ids.astype(jnp.int32), cache.index, axis=1
             )
-            kv_slots = jnp.arange(kv_segments.shape[1], dtype=jnp.int32)
-            mask = decoder_mask(segment_ids, kv_segments, cache.index + slots, kv_slots)
+            slots, kv_slots = jnp.arange(n, dtype=jnp.int32), jnp.arange(kv_segments.shape[1], dtype=jnp.int32)
+            attend = {"mask": decoder_mask(segment_ids, kv_segments, cache.index + slots, kv_slots)}
             index, kv = cache.index, (cache.k, cache.v)
-        shared = {"rope": mrope(positions, self.config.text), "mask": mask, "index": index, "deepstack": deepstack}
+        shared = {"rope": mrope(positions, self.config.text), "attend": attend, "index": index, "deepstack": deepstack}
         layer_ids = jnp.arange(self.config.text.num_hidden_layers, dtype=jnp.int32)
         h = nn.with_logical_constraint(embeds, ("batch", "length", "act_embed"))
         if self.config.runtime.scan_layers or self.is_initializing():

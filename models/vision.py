@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from sp_jax.models import layers
+from sp_jax.models.block_attention import segment_attention
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 _ACTIVATIONS = {
@@ -50,12 +51,14 @@ class _Attention(nn.Module):
     config: VisionConfig
     dtype: jnp.dtype
     param_dtype: jnp.dtype
+    attention_block: int
 
     @nn.compact
-    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> jax.Array:
-        """x `[N, D]`, cos/sin `[N, dv]` float32, mask `[R, 1, N/R, N/R]` bool → `[N, D]`.
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, segments: jax.Array) -> jax.Array:
+        """x `[N, D]`, cos/sin `[N, dv]` float32, segments `[R, N/R]` int → `[N, D]`.
 
-        The N patches are R rows of N/R (R = 1: the whole batch); attention never crosses a row.
+        The N patches are R rows of N/R (R = 1: the whole batch); attention never crosses a row or a segment and is
+        block-sparse (`block_attention.segment_attention`): a row costs about the sum of its images' patches squared.
         """
         c = self.config
         qkv = layers.Einsum(
@@ -71,8 +74,9 @@ class _Attention(nn.Module):
         q, k, v = qkv[:, 0], qkv[:, 1], qkv[:, 2]
         q = layers.apply_rope(q, cos[:, None], sin[:, None]).astype(self.dtype)
         k = layers.apply_rope(k, cos[:, None], sin[:, None]).astype(self.dtype)
-        rows = lambda a: a.reshape(mask.shape[0], -1, *a.shape[1:])  # [R, N/R, nv, dv]
-        out = layers.attention(rows(q), rows(k), rows(v), mask).reshape(q.shape)  # [N, nv, dv]
+        rows = lambda a: a.reshape(*segments.shape, *a.shape[1:])  # [R, N/R, nv, dv]
+        out = segment_attention(rows(q), rows(k), rows(v), segments, causal=False, block=self.attention_block)
+        out = out.reshape(q.shape)  # [N, nv, dv]
         return layers.Einsum(
             "Nnh,nhD->ND",
             (c.num_heads, c.head_dim, c.hidden_size),
@@ -118,20 +122,22 @@ class _Block(nn.Module):
     config: VisionConfig
     dtype: jnp.dtype
     param_dtype: jnp.dtype
+    attention_block: int
 
     @nn.compact
-    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, segments: jax.Array) -> jax.Array:
         kw = dict(config=self.config, dtype=self.dtype, param_dtype=self.param_dtype)
         eps = self.config.layer_norm_eps
-        x = x + _Attention(name="attn", **kw)(layers.LayerNorm(eps, name="norm1")(x), cos, sin, mask)
+        attn = _Attention(attention_block=self.attention_block, name="attn", **kw)
+        x = x + attn(layers.LayerNorm(eps, name="norm1")(x), cos, sin, segments)
         x = x + _Mlp(name="mlp", **kw)(layers.LayerNorm(eps, name="norm2")(x))
         return nn.with_logical_constraint(x, ("vit_tokens", "act_embed"))
 
 
-def _scan_body(block: _Block, carry: tuple[jax.Array, jax.Array], layer: jax.Array, cos, sin, mask, ds_layers):
+def _scan_body(block: _Block, carry: tuple[jax.Array, jax.Array], layer: jax.Array, cos, sin, segments, ds_layers):
     """One scan step: run block `layer`, and keep its output in DeepStack slot k where ds_layers[k] == layer."""
     x, ds = carry  # [N, D], [K, N, D]
-    x = block(x, cos, sin, mask)
+    x = block(x, cos, sin, segments)
     hit = jnp.asarray(ds_layers, jnp.int32) == layer  # [K]
     return (x, jnp.where(hit[:, None, None], x[None], ds)), None
 
@@ -204,7 +210,8 @@ class VisionTower(nn.Module):
             dtype=jnp.float32,  # the bilinear sum is done in float32 (docs/qwen3vl.md)
             param_dtype=self._param_dtype,
         )
-        self.blocks = layers.remat(_Block, rt.remat_policy, prevent_cse=False)(v, name="blocks", **kw)
+        block_kw = dict(attention_block=rt.attention_block, **kw)
+        self.blocks = layers.remat(_Block, rt.remat_policy, prevent_cse=False)(v, name="blocks", **block_kw)
         self.merger = _PatchMerger(v, postshuffle=False, **kw)
         if v.deepstack_visual_indexes:
             merger_stack = nn.vmap(
@@ -227,25 +234,27 @@ class VisionTower(nn.Module):
         angles = jnp.concatenate([angles, angles], axis=-1)
         return jnp.cos(angles), jnp.sin(angles)
 
-    def _run_blocks(self, x: jax.Array, cos: jax.Array, sin: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def _run_blocks(
+        self, x: jax.Array, cos: jax.Array, sin: jax.Array, segments: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
         v, rt = self.config.vision, self.config.runtime
         ds_layers = v.deepstack_visual_indexes
         ds = jnp.zeros((len(ds_layers), *x.shape), x.dtype)
         if rt.scan_layers or self.is_initializing():
             scan = nn.scan(
-                lambda block, carry, layer, cos, sin, mask: _scan_body(block, carry, layer, cos, sin, mask, ds_layers),
+                lambda block, carry, layer, cos, sin, seg: _scan_body(block, carry, layer, cos, sin, seg, ds_layers),
                 variable_axes={"params": 0},
                 split_rngs={"params": True},
                 in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast),
                 length=v.depth,
                 metadata_params={nn.PARTITION_NAME: "layers"},
             )
-            (x, ds), _ = scan(self.blocks, (x, ds), jnp.arange(v.depth), cos, sin, mask)
+            (x, ds), _ = scan(self.blocks, (x, ds), jnp.arange(v.depth), cos, sin, segments)
             return x, ds
         # Unscanned: the same body over slices of the stacked tree; prevent_cse keeps XLA from merging the remat
         # recomputation away outside a loop.
         block = layers.remat(_Block, rt.remat_policy, prevent_cse=True)(
-            v, dtype=self._dtype, param_dtype=self._param_dtype, parent=None
+            v, dtype=self._dtype, param_dtype=self._param_dtype, attention_block=rt.attention_block, parent=None
         )
         (x, ds), _ = layers.unrolled_scan(
             block,
@@ -254,8 +263,8 @@ class VisionTower(nn.Module):
             jnp.arange(v.depth),
             cos,
             sin,
-            mask,
-            method=lambda blk, carry, layer, cos, sin, mask: _scan_body(blk, carry, layer, cos, sin, mask, ds_layers),
+            segments,
+            method=lambda blk, carry, layer, cos, sin, seg: _scan_body(blk, carry, layer, cos, sin, seg, ds_layers),
         )
         return x, ds
 
@@ -275,7 +284,7 @@ class VisionTower(nn.Module):
         pos = jnp.einsum("ntd,nt->nd", taps, flat(inputs["pos_embed_weight"]).astype(jnp.float32))
         x = nn.with_logical_constraint(x + pos.astype(self._dtype), ("vit_tokens", "act_embed"))
         cos, sin = self._rope(flat(inputs["positions"]))
-        return self._run_blocks(x, cos, sin, layers.segment_mask(segments, segments))
+        return self._run_blocks(x, cos, sin, segments)
 
     def __call__(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
         """→ (final merger output `[M, O]`, DeepStack merger outputs `[K, M, O]`)."""

@@ -289,6 +289,17 @@ def test_packed_iterator_resumes_exactly(packed_config, tokenizer):
         jax.tree.map(np.testing.assert_array_equal, a, b)
 
 
+def test_grain_workers_give_the_rows_of_one_process(packed_config, tokenizer):
+    """Workers process records; packing stays in the main process (packing per worker would pack each worker's share
+    of the records into different rows). Two workers: with one, per-worker packing would look the same."""
+    want, _ = pipeline.make_iterator(packed_config.data, RGB_CFG, batch_size=2, tokenizer=tokenizer)
+    data = packed_config.data.copy_and_resolve_references()
+    data.num_workers = 2
+    got, _ = pipeline.make_iterator(data, RGB_CFG, batch_size=2, tokenizer=tokenizer)
+    for _ in range(3):
+        jax.tree.map(np.testing.assert_array_equal, next(got), next(want))
+
+
 def test_trainer_logs_utilisation_and_counts_epochs_in_packed_rows(packed_config, tmp_path):
     c = packed_config.copy_and_resolve_references()
     c.stage2.update(num_steps=-1, epochs=1.0)
