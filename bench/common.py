@@ -83,21 +83,10 @@ def set_torch_threads(n: int = TORCH_THREADS) -> None:
     torch.set_num_threads(n)
 
 
-def timeit(fn: Callable[[], Any], warmup: int, repeats: int) -> dict[str, Any]:
-    """Median wall time of `fn()` (which must block until its work is done) after `warmup` untimed calls."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "runs_s": [round(t, 4) for t in times]}
-
-
-def timeit_interleaved(fns: dict[str, Callable[[], Any]], warmup: int, repeats: int) -> dict[str, dict[str, Any]]:
-    """`timeit` for several functions, their timed runs interleaved (a, b, a, b, ...) so that a load change on a
-    shared machine hits all of them alike; each gets `warmup` untimed calls first."""
+def run_times(fns: dict[str, Callable[[], Any]], warmup: int, repeats: int) -> dict[str, list[float]]:
+    """Wall times in seconds of `repeats` calls of each of `fns` (each must block until its work is done), after
+    `warmup` untimed calls each; the timed runs are interleaved (a, b, a, b, ...) so that a load change on a shared
+    machine hits all of them alike. The one timing loop of the benches."""
     for fn in fns.values():
         for _ in range(warmup):
             fn()
@@ -107,7 +96,15 @@ def timeit_interleaved(fns: dict[str, Callable[[], Any]], warmup: int, repeats: 
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
-    return {name: {"median_s": statistics.median(t), "runs_s": [round(x, 4) for x in t]} for name, t in times.items()}
+    return times
+
+
+def timeit_interleaved(fns: dict[str, Callable[[], Any]], warmup: int, repeats: int) -> dict[str, dict[str, Any]]:
+    """`run_times` summarised per function: `median_s` and every run `runs_s` (full precision: `paired_ratio` reads
+    them)."""
+    return {
+        name: {"median_s": statistics.median(t), "runs_s": t} for name, t in run_times(fns, warmup, repeats).items()
+    }
 
 
 def paired_ratio(slow: dict[str, Any], fast: dict[str, Any]) -> float:
@@ -176,13 +173,7 @@ class BenchRun:
 
 def best_time(fn: Callable[[], Any], repeats: int) -> float:
     """Fastest of `repeats` blocking calls of `fn` (after one untimed call)."""
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    return min(run_times({"fn": fn}, warmup=1, repeats=repeats)["fn"])
 
 
 def matmul_fn(n: int = 2048) -> tuple[Callable[[], Any], float]:

@@ -191,9 +191,9 @@ def main(argv: list[str] | None = None) -> None:
         "roofline": roofline,
         "machine_roofline": roof.summary(),
         "flops_counted": (
-            "spec 7.4, multiply-add=2, train=3x forward; decoder over all T tokens (causal attention S/2 keys), vision "
-            "tower over all patches, LM head at sp-jax's supervised rows in logits_chunk chunks (sp_jax) or at all "
-            "T positions (hf); useful = LM head at the supervised positions only"
+            "docs/qwen3vl.md (FLOPs): multiply-add=2, train=3x forward; decoder over all T tokens (causal attention "
+            "S/2 keys), vision tower over all patches, LM head at sp-jax's supervised rows in logits_chunk chunks "
+            "(sp_jax) or at all T positions (hf); useful = LM head at the supervised positions only"
         ),
         "flops_per_sample": {"sp_jax": sp_flops, "hf": hf_flops, "useful": useful},
         "initial_loss": {"sp_jax": sp_first_loss, "hf": hf_first_loss},

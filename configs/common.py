@@ -98,7 +98,7 @@ def base_config() -> ml_collections.ConfigDict:
             "max_pixels": 16777216,
             "packing": False,  # several whole samples per row of seq_len tokens (docs/architecture.md)
             "patches_per_row": 0,  # packing: patch budget of each row, per tower (a multiple of merge_size²)
-            "packing_bins": 0,  # packing: open rows first fit picks from (0 = 4 x the micro-batch)
+            "packing_bins": 0,  # packing: open rows first fit picks from (0 = 4 x the global micro-batch)
             "shuffle_seed": 0,
             "num_workers": 0,
         }

@@ -1,18 +1,23 @@
 """The grain input pipeline: TFDS ArrayRecord → decoded records → processed examples → static-shape batches.
 
-    RecordSource (tfds.data_source + decode_record)  →  this process's shard  →  shuffle (seed, reshuffled per epoch)
-    →  repeat  →  Processor (resize, depth encoding, patchify, chat template, loss mask, M-RoPE)  →  batch + collate
-    (pad to seq_len and to batch·patches-per-image)  →  worker processes (`mp_prefetch`)
+    RecordSource (tfds.data_source + decode_record)  →  shuffle (seed, reshuffled per epoch)  →  repeat  →  Processor
+    (resize, depth encoding, patchify, chat template, loss mask, M-RoPE)  →  batch + collate (pad to seq_len, each
+    sample's images in its own row of patches)  →  this process's rows  →  worker processes (`mp_prefetch`)
 
 With `data.packing` (`make_packed_dataset`) images keep their native size (smart-resize) and the processed examples
 are first-fit packed into rows of `seq_len` tokens and `patches_per_row` patches (`input_pipeline.packing`) before
 batching; the rest is the same.
 
-Sharding happens on record indices before shuffling, so the shards of different processes are disjoint and together
-cover the split (process i reads records i, i + n, i + 2n, ...; shard sizes differ by at most one). The pipeline is
-a pure function of (records, seed, shard): the same seed gives the same batches whatever the number of workers, and
-`iterator.get_state()` / `set_state()` (grain's checkpointable iterator, saved with `grain.checkpoint.CheckpointSave`
-by the trainer) resume it exactly. Every error raised while reading or processing a record names the record.
+Global batches first, then each process's rows: the shuffled record stream is cut into global batches of
+`batch_size x shard_count` samples, and process i of n takes rows i·b .. (i+1)·b - 1 of each (its devices hold that
+block of the batch axis, `jax.make_array_from_process_local_data`). So the global batches do not depend on the number
+of processes: 2 processes of 4 rows see exactly the batches of 1 process of 8. Unpacked, a process reads and
+processes only its own rows' records (random access); packed, which rows a sample lands in depends on every sample
+before it, so each process packs the whole global stream and keeps its rows (the input work is not divided). The
+pipeline is a pure function of (records, seed, shard): the same seed gives the same batches whatever the number of
+workers, and `iterator.get_state()` / `set_state()` (grain's checkpointable iterator, saved with
+`grain.checkpoint.CheckpointSave` by the trainer) resume it exactly. Every error raised while reading or processing a
+record names the record.
 """
 
 from __future__ import annotations
@@ -21,11 +26,12 @@ from collections.abc import Sequence
 from typing import Any
 
 import grain
+import jax
 import ml_collections
 
 from sp_jax.input_pipeline import packing, tfds_builder
 from sp_jax.input_pipeline import processor as processor_lib
-from sp_jax.models.batch import Batch
+from sp_jax.models.batch import Batch, batch_axes
 from sp_jax.models.config import ModelConfig, VisionConfig
 
 
@@ -55,38 +61,61 @@ class ProcessRecord(grain.transforms.Map):
 
 
 class Collate:
-    """Picklable batch_fn: `processor.collate` to static shapes (right padding, as training wants)."""
+    """Picklable batch_fn: `processor.collate` to static shapes (right padding, as training wants), each sample's
+    images in a row of `patches_per_row` patches."""
 
-    def __init__(self, vision: VisionConfig, seq_len: int, pad_patches_to: int, pad_token_id: int):
-        self.vision, self.seq_len, self.pad_patches_to, self.pad_token_id = (
+    def __init__(self, vision: VisionConfig, seq_len: int, patches_per_row: int, pad_token_id: int):
+        self.vision, self.seq_len, self.patches_per_row, self.pad_token_id = (
             vision,
             seq_len,
-            pad_patches_to,
+            patches_per_row,
             pad_token_id,
         )
 
     def __call__(self, examples: Sequence[dict[str, Any]]) -> Batch:
         return processor_lib.collate(
-            examples, self.vision, self.seq_len, self.pad_patches_to, "right", pad_token_id=self.pad_token_id
+            examples,
+            self.vision,
+            self.seq_len,
+            padding_side="right",
+            pad_token_id=self.pad_token_id,
+            patches_per_row=self.patches_per_row,
         )
 
 
-def _records(
-    source: Sequence[dict[str, Any]],
-    batch_size: int,
-    seed: int,
-    shard_index: int,
-    shard_count: int,
-    num_epochs: int | None,
-) -> grain.MapDataset:
-    """This process's shard of `source`, shuffled (reshuffled every epoch) and repeated."""
+class ProcessRows(grain.transforms.Map):
+    """A global batch → rows `index·b .. (index+1)·b - 1` (b = its rows / `count`) of every field."""
+
+    def __init__(self, index: int, count: int):
+        self.index, self.count = index, count
+
+    def map(self, batch: Batch) -> Batch:
+        return process_rows(batch, self.index, self.count)
+
+
+def process_rows(batch: Batch, index: int, count: int) -> Batch:
+    """Process `index` of `count`'s block of the rows of `batch` (every field along its `batch_axis`; the vision
+    inputs must be per row, `[B, P, ...]`)."""
+    b = batch.shape[0] // count
+    rows = slice(index * b, (index + 1) * b)
+    take = lambda x, axis: x[(slice(None),) * axis + (rows,)]
+    out = {}
+    for name, axis in batch_axes().items():
+        value = getattr(batch, name)
+        out[name] = None if value is None else jax.tree.map(lambda x, axis=axis: take(x, axis), value)
+    return Batch(**out)
+
+
+def _check_shard(shard_index: int, shard_count: int, batch_size: int) -> None:
     if not 0 <= shard_index < shard_count:
         raise ValueError(f"shard_index {shard_index} outside [0, shard_count={shard_count})")
-    if len(source) < shard_count:
-        raise ValueError(f"source: {len(source)} records cannot be sharded over {shard_count} processes")
     if batch_size <= 0:
         raise ValueError(f"batch_size = {batch_size}; expected > 0")
-    return grain.MapDataset.source(source)[shard_index::shard_count].shuffle(seed=seed).repeat(num_epochs)
+
+
+def _records(source: Sequence[dict[str, Any]], seed: int, num_epochs: int | None) -> grain.MapDataset:
+    """The global record stream: `source` shuffled (reshuffled every epoch) and repeated, the same in every process."""
+    return grain.MapDataset.source(source).shuffle(seed=seed).repeat(num_epochs)
 
 
 def make_dataset(
@@ -100,24 +129,26 @@ def make_dataset(
     shard_count: int = 1,
     num_epochs: int | None = None,
 ) -> grain.MapDataset:
-    """Batches of this shard of `source` (random access to decoded records), as a grain MapDataset.
+    """This process's `batch_size` rows of each global batch of `batch_size x shard_count` samples of `source`
+    (random access to decoded records: only this process's records are read), as a grain MapDataset.
 
     `num_epochs=None` repeats forever (reshuffling every epoch), so all processes can always take a step; a finite
-    count ends after that many passes, dropping the last incomplete batch. Needs a fixed `processor.config.image_size`
-    so that every batch has the same number of patches.
+    count ends after that many passes, dropping the last incomplete global batch. Needs a fixed
+    `processor.config.image_size` so that every batch has the same number of patches.
     """
     if processor.config.image_size is None:
         raise ValueError(
             "processor.config.image_size: unpacked batches need a fixed image size for static shapes "
             "(native resolution needs data.packing)"
         )
-    ds = _records(source, batch_size, seed, shard_index, shard_count, num_epochs)
+    _check_shard(shard_index, shard_count, batch_size)
     vision = processor.model_config.vision
     h, w = processor.config.image_size
     patches = (h // vision.patch_size) * (w // vision.patch_size)
-    ds = ds.map(ProcessRecord(processor))
-    collate = Collate(vision, seq_len, batch_size * patches, processor.pad_id)
-    return ds.batch(batch_size, drop_remainder=True, batch_fn=collate)
+    ds = _records(source, seed, num_epochs).map(ProcessRecord(processor))
+    # Consecutive blocks of `batch_size` samples; process i takes blocks i, i + n, ...: rows i·b.. of each global batch.
+    ds = ds.batch(batch_size, drop_remainder=True, batch_fn=Collate(vision, seq_len, patches, processor.pad_id))
+    return ds[: len(ds) // shard_count * shard_count][shard_index::shard_count]
 
 
 def make_packed_dataset(
@@ -133,25 +164,27 @@ def make_packed_dataset(
     shard_count: int = 1,
     num_epochs: int | None = None,
 ) -> grain.IterDataset:
-    """Packed batches of this shard of `source` (`input_pipeline.packing`): `batch_size` rows of `seq_len` tokens
-    and `patches_per_row` patches per tower, each row holding as many whole samples as fit (first fit over
-    `num_bins` open rows, default 4·batch_size). Images may have any size (smart-resize), so records are processed
-    in their own shapes; shuffling and sharding are those of `make_dataset`.
-    """
+    """This process's `batch_size` rows of each global batch of packed rows (`input_pipeline.packing`):
+    `batch_size x shard_count` rows of `seq_len` tokens and `patches_per_row` patches per tower, each row holding as
+    many whole samples as fit (first fit over `num_bins` open rows, default 4·batch_size·shard_count). Images may have
+    any size (smart-resize), so records are processed in their own shapes; every process packs the whole global
+    stream (module docstring)."""
     vision = processor.model_config.vision
     if patches_per_row <= 0 or patches_per_row % vision.merge_unit:
         raise ValueError(f"patches_per_row = {patches_per_row}: must be a positive multiple of {vision.merge_unit}")
-    ds = _records(source, batch_size, seed, shard_index, shard_count, num_epochs)
-    ds = ds.map(ProcessRecord(processor, max_patches=patches_per_row)).to_iter_dataset()
+    _check_shard(shard_index, shard_count, batch_size)
+    rows = batch_size * shard_count
+    ds = _records(source, seed, num_epochs).map(ProcessRecord(processor, max_patches=patches_per_row))
     ds = packing.pack(
-        ds,
+        ds.to_iter_dataset(),
         seq_len=seq_len,
         patches_per_row=patches_per_row,
-        num_bins=num_bins or 4 * batch_size,
+        num_bins=num_bins or 4 * rows,
         pad_token_id=processor.pad_id,
         depth=processor.depth_enabled,
     )
-    return ds.batch(batch_size, drop_remainder=True, batch_fn=packing.PackedCollate(vision, patches_per_row))
+    ds = ds.batch(rows, drop_remainder=True, batch_fn=packing.PackedCollate(vision, patches_per_row))
+    return ds.map(ProcessRows(shard_index, shard_count)) if shard_count > 1 else ds
 
 
 def check_answer_budget(
@@ -187,8 +220,9 @@ def make_iterator(
 
     data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W); 0 = native
       resolution, `min_pixels` / `max_pixels`), `num_workers`, `shuffle_seed` (used unless `seed` is given);
-      `packing` (bool) with `patches_per_row` and `packing_bins` (0 = 4·batch_size) for packed batches.
-    batch_size: per process (rows, when packing). Shards default to `grain.sharding.ShardByJaxProcess()`.
+      `packing` (bool) with `patches_per_row` and `packing_bins` (0 = 4 x the global micro-batch) for packed batches.
+    batch_size: per process (rows, when packing): each global batch is `batch_size x shard_count` rows, the same
+      whatever the number of processes. Shards default to `grain.sharding.ShardByJaxProcess()`.
     The iterator yields `models.batch.Batch`es and has `get_state()` / `set_state(state)`. Before any batch, every
     answer of the split is checked against `max_answer_tokens` (`check_answer_budget`).
     """

@@ -349,9 +349,17 @@ class Processor:
 
 
 def _pack_images(
-    examples: Sequence[dict[str, Any]], key: str, vision: VisionConfig, pad_patches_to: int | None
+    examples: Sequence[dict[str, Any]],
+    key: str,
+    vision: VisionConfig,
+    pad_patches_to: int | None,
+    patches_per_row: int | None,
 ) -> dict[str, np.ndarray]:
-    """All `key` images of the batch as one patch sequence (`vision_layout.vision_inputs` + pixel_values)."""
+    """The `key` images of the batch (`vision_layout.vision_inputs` + pixel_values): one patch sequence `[N, ...]`
+    padded to `pad_patches_to`, or with `patches_per_row` each example's images in its own row `[B, P, ...]`."""
+    if patches_per_row is not None:
+        rows = [_pack_images([e], key, vision, patches_per_row, None) for e in examples]
+        return {k: np.stack([r[k] for r in rows]) for k in rows[0]}
     grids = np.concatenate([e[key]["grid_thw"] for e in examples])
     pixels = np.concatenate([e[key]["pixel_values"] for e in examples])
     return vision_layout.vision_inputs(grids, vision, pad_patches_to=pad_patches_to, pixel_values=pixels)
@@ -364,13 +372,16 @@ def collate(
     pad_patches_to: int | None = None,
     padding_side: Literal["right", "left"] = "right",
     pad_token_id: int = 151643,
+    patches_per_row: int | None = None,
 ) -> Batch:
     """Examples → a `models.batch.Batch` (static shapes when both pad sizes are given).
 
     Text arrays are padded to `pad_to_length` (default: the longest example) on `padding_side` (left for
     generation, so every prompt ends at the last column); padding has attention_mask 0, positions 0, loss_mask 0 and
     targets `pad_token_id`. Images (and depth images) of all examples are packed into one patch sequence padded to
-    `pad_patches_to` (default: no padding).
+    `pad_patches_to` (default: no padding), or, with `patches_per_row`, into one row of that many patches per example
+    (`[B, P, ...]`, the packed batches' layout: the vision inputs then split along the batch like the tokens, which
+    training on several devices and processes needs; docs/architecture.md).
     """
     if not examples:
         raise ValueError("examples: empty batch")
@@ -399,12 +410,13 @@ def collate(
         positions[:, i, cols] = e["positions"]
         loss_mask[i, cols] = e["loss_mask"]
         targets[i, cols] = e["targets"]
+    images = lambda key: _pack_images(examples, key, vision_config, pad_patches_to, patches_per_row)
     return Batch(
         input_ids=input_ids,
         attention_mask=attention_mask,
         positions=positions,
-        rgb=_pack_images(examples, "rgb", vision_config, pad_patches_to),
-        depth=_pack_images(examples, "depth", vision_config, pad_patches_to) if all(has_depth) else None,
+        rgb=images("rgb"),
+        depth=images("depth") if all(has_depth) else None,
         loss_mask=loss_mask,
         targets=targets,
         rope_deltas=np.asarray([[e["rope_delta"]] for e in examples], np.int32),

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from sp_jax.models.batch import Batch, batch_axes
+from sp_jax.models.batch import VISION_FIELDS, Batch, batch_axes, vision_per_row
 
 MESH_AXES = ("data", "fsdp", "tensor")
 BATCH_AXES = ("data", "fsdp")
@@ -210,10 +210,11 @@ def batch_shard_count(mesh: Mesh) -> int:
 
 
 def batch_shardings(batch: Batch, mesh: Mesh, stacked: bool = False) -> Batch:
-    """Shardings for a `Batch`, from its fields' `batch_axis` (models/batch.py): sequence fields split over
-    `('data', 'fsdp')`, the vision inputs replicated, absent fields None. `stacked`: the `[A, ...]` accumulation stack
-    (a replicated leading axis). The batch size must divide `data * fsdp` (a silent replication would hide a
-    misconfigured run)."""
+    """Shardings for a host `Batch` (this process's rows), from its fields' `batch_axis` (models/batch.py): sequence
+    fields and per-row vision inputs split over `('data', 'fsdp')`, a flat vision patch list replicated, absent fields
+    None. `stacked`: the `[A, ...]` accumulation stack (a replicated leading axis). The global batch size (the host
+    batch's times the process count) must divide `data * fsdp` (a silent replication would hide a misconfigured
+    run)."""
     n = batch_shard_count(mesh)
     replicated = NamedSharding(mesh, PartitionSpec())
     out: dict[str, Any] = {}
@@ -221,13 +222,14 @@ def batch_shardings(batch: Batch, mesh: Mesh, stacked: bool = False) -> Batch:
         value = getattr(batch, name)
         if value is None:
             out[name] = None
-        elif axis is None:
+        elif axis is None or (name in VISION_FIELDS and not vision_per_row(value, stacked)):
             out[name] = jax.tree.map(lambda _: replicated, value)
         else:
             axis += int(stacked)
-            if np.shape(value)[axis] % n:
-                raise ValueError(f"batch.{name}: batch size {np.shape(value)[axis]} not divisible by data*fsdp = {n}")
-            out[name] = batch_sharding(mesh, np.ndim(value), axis)
+            size = np.shape(jax.tree.leaves(value)[0])[axis] * jax.process_count()
+            if size % n:
+                raise ValueError(f"batch.{name}: batch size {size} not divisible by data*fsdp = {n}")
+            out[name] = jax.tree.map(lambda x, axis=axis: batch_sharding(mesh, np.ndim(x), axis), value)
     return Batch(**out)
 
 

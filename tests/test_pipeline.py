@@ -73,13 +73,13 @@ def test_batches_have_static_shapes_and_match_the_processor(dataset_dir, process
     assert n == N_RECORDS
     batch = next(it)
     assert batch.input_ids.shape == (BATCH, SEQ_LEN) and batch.positions.shape == (3, BATCH, SEQ_LEN)
-    assert batch.rgb["pixel_values"].shape == batch.depth["pixel_values"].shape == (BATCH * 4, 1536)
+    assert batch.rgb["pixel_values"].shape == batch.depth["pixel_values"].shape == (BATCH, 4, 1536)  # a row each
     # The same records through the processor + collate directly give the same batch.
     source = tfds_builder.RecordSource(dataset_dir, "train")
     by_question = {int(source[i]["question"].split()[1]): source[i] for i in range(len(source))}
     records = [by_question[q] for q in _question_ids(batch, processor.tokenizer)]
     examples = [processor(r["rgb"], r["depth_mm"], r["question"], r["answer"], r["intrinsics"]) for r in records]
-    _assert_batches_equal(batch, proc.collate(examples, CONFIG.vision, SEQ_LEN, BATCH * 4))
+    _assert_batches_equal(batch, proc.collate(examples, CONFIG.vision, SEQ_LEN, patches_per_row=4))
 
 
 def test_restore_reproduces_the_next_batches_and_seed_fixes_the_order(dataset_dir, processor):

@@ -70,7 +70,7 @@ class TinyLM(nn.Module):
         w = self.param(
             "kernel", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vit_patch", "vit_embed")), (1536, 8)
         )
-        h = emb[batch.input_ids] + jnp.tanh(batch.rgb["pixel_values"] @ w).mean(0)
+        h = emb[batch.input_ids] + jnp.tanh(batch.rgb["pixel_values"] @ w).reshape(-1, 8).mean(0)  # any layout
         return h * jnp.nan if self.poison else h
 
     def logits(self, h):

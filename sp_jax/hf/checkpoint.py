@@ -455,8 +455,11 @@ def save_sp_jax_folder(
     write_extra: Callable[[Path], None] | None = None,
 ) -> Path:
     """params → `path/config.json` + an orbax checkpoint `path/params`, atomically (`write_extra` as in
-    `save_hf_folder`)."""
+    `save_hf_folder`). The calling process writes it alone (in a multi-process job: host arrays, e.g. from
+    `multihost_utils.process_allgather`)."""
     import orbax.checkpoint as ocp
+
+    alone = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(), active_processes={jax.process_index()})
 
     with atomic_folder(path) as tmp:
         if write_extra is not None:
@@ -464,7 +467,7 @@ def save_sp_jax_folder(
             if (tmp / "config.json").exists() or (tmp / "params").exists():
                 raise ValueError("write_extra created config.json or params/, which save_sp_jax_folder writes itself")
         (tmp / "config.json").write_text(json.dumps(config.to_hf_dict(), indent=2) + "\n")
-        with ocp.StandardCheckpointer() as ckptr:
+        with ocp.StandardCheckpointer(multiprocessing_options=alone) as ckptr:
             ckptr.save((tmp / "params").absolute(), dict(params))
     return Path(path)
 

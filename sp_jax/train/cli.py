@@ -12,12 +12,15 @@ the mesh), then the data set and the workdir; each problem is a `UserError` nami
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import jax
 import ml_collections
 from absl import flags
+from jax.experimental import multihost_utils
 from ml_collections import config_flags
 
 from sp_jax.configs.common import model_config_from
@@ -81,7 +84,7 @@ def check_workdir(workdir: Path) -> None:
         raise UserError(f"--workdir {workdir}: exists and is not a folder")
     try:
         workdir.mkdir(parents=True, exist_ok=True)
-        probe = workdir / ".sp_jax_write_test"
+        probe = workdir / f".sp_jax_write_test.{os.getpid()}"  # one per process: a multi-process job shares it
         probe.write_text("")
         probe.unlink()
     except OSError as e:
@@ -106,11 +109,19 @@ def main(argv: list[str]) -> int:
         print(f"stage {config.train.stage} stopped at step {int(result.state.step)} (SIGTERM); saved, rerun to resume")
         return 143
     last = result.history[-1] if result.history else {}
-    print(
-        f"stage {config.train.stage} done at step {int(result.state.step)}: loss {last.get('loss', float('nan')):.6f}"
-    )
-    model_dir = export_model(config, result.state.params, args.workdir / "model")
-    print(f"model: {model_dir} (an sp-jax folder: `sp-jax convert {model_dir} OUT --to hf`, `sp-jax predict`)")
+    model_dir = args.workdir / "model"
+    if jax.process_count() > 1:
+        # Every process takes part in gathering the (possibly sharded) parameters; process 0 alone writes the folder.
+        params = multihost_utils.process_allgather(result.state.params, tiled=True)
+        if jax.process_index() == 0:
+            export_model(config, params, model_dir)
+        multihost_utils.sync_global_devices("sp-jax train: model exported")
+    else:
+        export_model(config, result.state.params, model_dir)
+    if jax.process_index() == 0:
+        loss = last.get("loss", float("nan"))
+        print(f"stage {config.train.stage} done at step {int(result.state.step)}: loss {loss:.6f}")
+        print(f"model: {model_dir} (an sp-jax folder: `sp-jax convert {model_dir} OUT --to hf`, `sp-jax predict`)")
     return 0
 
 

@@ -26,6 +26,7 @@ from typing import Any
 import jax
 import ml_collections
 import numpy as np
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from sp_jax import sharding
@@ -35,7 +36,7 @@ from sp_jax.hf import checkpoint as hf_checkpoint
 from sp_jax.input_pipeline import pipeline
 from sp_jax.models import model as model_lib
 from sp_jax.models.adapter import ModelFns, build_model
-from sp_jax.models.batch import Batch, stack
+from sp_jax.models.batch import VISION_FIELDS, Batch, stack, vision_per_row
 from sp_jax.models.config import ModelConfig
 from sp_jax.train import checkpoint, metrics
 from sp_jax.train.state import StateLayout, TrainState, fresh_state, random_params, state_layout
@@ -82,11 +83,13 @@ def pipeline_data(config: ml_collections.ConfigDict, model_cfg: ModelConfig, mic
     it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch)
     if not config.data.get("packing", False):
         return Data(iterator=it, num_records=n)
-    # Packed: how many samples a row holds, measured on the first batches of a separate iterator (same seed: the same
-    # estimate on every run and resume), gives the length of an epoch in steps.
+    # Packed: how many samples a row holds, measured on the first global batches of a separate iterator (same seed: the
+    # same estimate on every run, resume and process), gives the length of an epoch in steps.
     probe_config = config.data.copy_and_resolve_references()
     probe_config.num_workers = 0
-    probe, _ = pipeline.make_iterator(probe_config, model_cfg, batch_size=micro_batch)
+    probe, _ = pipeline.make_iterator(
+        probe_config, model_cfg, batch_size=micro_batch * jax.process_count(), shard_index=0, shard_count=1
+    )
     probe_batches = [next(probe) for _ in range(PROBE_BATCHES)]
     rows = sum(b.input_ids.shape[0] for b in probe_batches)
     samples = sum(metrics.sample_count(b) for b in probe_batches)
@@ -140,25 +143,42 @@ def check_config(config: ml_collections.ConfigDict) -> int:
         mesh = sharding.make_mesh(**config.mesh)
     except ValueError as e:
         raise UserError(f"config.mesh: {e}") from e
-    micro, batch_devices = batch // accum, mesh.shape["data"] * mesh.shape["fsdp"]
-    if micro % jax.process_count() or micro % batch_devices:
+    micro, batch_devices, processes = batch // accum, sharding.batch_shard_count(mesh), jax.process_count()
+    if micro % processes or micro % batch_devices:
         raise UserError(
             f"config.train.batch_size / grad_accum = {micro} (the micro-batch) must be divisible by the "
-            f"{batch_devices} devices of the mesh's data x fsdp axes and by {jax.process_count()} process(es)"
+            f"{batch_devices} devices of the mesh's data x fsdp axes and by {processes} process(es)"
         )
-    return micro // jax.process_count()
+    if batch_devices % processes:
+        # Each process loads only its block of rows, so the batch axis must be split at least once per process.
+        raise UserError(
+            f"config.mesh: the data x fsdp axes ({batch_devices} devices) must be a multiple of the {processes} "
+            "processes (each process holds its own rows of every batch)"
+        )
+    if processes > 1 and config.train.eval_every and config.train.eval_bench:
+        raise UserError("config.train.eval_every: the periodic bench evaluation runs in single-process jobs only")
+    return micro // processes
 
 
 class _Preemption:
-    """SIGTERM sets a flag the loop checks after each step (save, then return); the old handler is restored."""
+    """SIGTERM sets a flag the loop checks after each step (save, then return); the old handler is restored.
+
+    In a multi-process job the processes agree after every step (any process signalled stops all, at the same step),
+    since saving is collective and one process leaving alone would leave the others waiting."""
 
     def __init__(self):
-        self.requested = False
+        self.signalled = False
         self._previous = None
+
+    @property
+    def requested(self) -> bool:
+        if jax.process_count() == 1:
+            return self.signalled
+        return bool(multihost_utils.process_allgather(np.asarray(self.signalled)).any())
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGTERM, lambda *_: setattr(self, "requested", True))
+            self._previous = signal.signal(signal.SIGTERM, lambda *_: setattr(self, "signalled", True))
         return self
 
     def __exit__(self, *_):
@@ -224,6 +244,19 @@ def _checked_micro_batches(data: Data, model: ModelFns, config: ml_collections.C
     return micros
 
 
+def _check_process_local(batch: Batch) -> None:
+    """A multi-process job assembles each global batch from the processes' rows: every field must have a batch axis."""
+    if jax.process_count() == 1:
+        return
+    for name in VISION_FIELDS:
+        images = getattr(batch, name)
+        if images is not None and not vision_per_row(images, stacked=True):
+            raise UserError(
+                f"batch.{name}: one patch list for the whole batch cannot be split over {jax.process_count()} "
+                "processes; multi-process training needs per-row vision inputs [B, P, ...] (the grain pipeline's)"
+            )
+
+
 def train(
     config: ml_collections.ConfigDict,
     workdir: str | Path,
@@ -272,6 +305,7 @@ def train(
             for step in range(int(state.step) + 1, total + 1):
                 batch = stack(_checked_micro_batches(data, model, config, step))
                 if step_fn is None:
+                    _check_process_local(batch)
                     batch_sh = sharding.batch_shardings(batch, mesh, stacked=True)
                     step_fn = make_train_step(model, layout, batch_sh, tc.logits_chunk)
                 global_batch = jax.tree.map(jax.make_array_from_process_local_data, batch_sh, batch)
@@ -290,10 +324,11 @@ def train(
                     for hook in hooks:
                         if result := hook(step, state):
                             log.write(step, result)
-                if step % tc.ckpt_every == 0 or step == total or preemption.requested:
+                stop = preemption.requested
+                if step % tc.ckpt_every == 0 or step == total or stop:
                     log.flush()  # the loss of the step being saved must be finite
                     ckpt.save(step, state, data.iterator, config_json)
-                if preemption.requested:
+                if stop:
                     preempted = True
                     break
             log.flush()
