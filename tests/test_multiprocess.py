@@ -182,7 +182,9 @@ def _params(workdir: Path, step: int):
     return jax.tree.map(np.asarray, checkpoint.restore_params(workdir / "checkpoints", target, step=step))
 
 
-@pytest.mark.slow  # measured 0:00 on the shared 2-core machine under load (3 CLI jobs)
+# 3 `sp-jax train` launches, each compiling the mini train step: measured 7 min for the 1-process launch alone on
+# the shared 2-core machine at load 15-19 (nice 19); several minutes on a quiet one.
+@pytest.mark.slow
 def test_two_processes_train_preempt_resume_and_export_like_one(tmp_path):
     """1 process x 8 devices, then 2 processes x 4 devices: SIGTERM to process 1 alone stops both at the same step
     (saved as one checkpoint), the relaunched job resumes it, and every step's loss and the final parameters equal
