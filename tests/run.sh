@@ -4,8 +4,9 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 python3 -m pip install -q -e ".[test]" || exit 1
-# Two workers, one test file each at a time (module-scoped compiled fixtures stay shared within a file).
-python3 -m pytest -q -n 2 --dist loadfile "$@"
+# Two workers, one test file each at a time (module-scoped compiled fixtures stay shared within a file), in collection
+# order: tests/conftest.py collects the longest files first, so neither worker is left with one at the end.
+python3 -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder "$@"
 rc=$?
 if [ "$rc" -eq 5 ]; then echo "tests/run.sh: pytest collected no tests" >&2; exit 1; fi
 exit "$rc"

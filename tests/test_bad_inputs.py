@@ -20,6 +20,8 @@ import flax.linen as nn
 import jax
 import numpy as np
 import pytest
+from helpers import run_cli
+from hf_reference import tiny_config
 from PIL import Image
 
 from sp_jax import cli, depth, files
@@ -32,50 +34,9 @@ from sp_jax.eval import bench as bench_lib
 from sp_jax.hf import checkpoint
 from sp_jax.input_pipeline import tfds_builder
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
-from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import init_params
 from sp_jax.train import cli as train_cli
 from sp_jax.train import trainer
-
-
-def run(argv: list[str], capsys) -> tuple[int, str]:
-    """`sp-jax ARGV` in process → (exit status, stderr)."""
-    try:
-        rc = cli.main(argv)
-    except SystemExit as e:  # argparse's own usage errors
-        rc = e.code
-    return rc, capsys.readouterr().err
-
-
-def tiny_config() -> ModelConfig:
-    return ModelConfig().replace(
-        vision=dict(
-            depth=1,
-            hidden_size=32,
-            num_heads=2,
-            intermediate_size=64,
-            out_hidden_size=64,
-            num_position_embeddings=64,
-            deepstack_visual_indexes=(0,),
-        ),
-        text=dict(
-            vocab_size=512,
-            hidden_size=64,
-            intermediate_size=128,
-            num_hidden_layers=1,
-            num_attention_heads=4,
-            num_key_value_heads=2,
-            head_dim=16,
-            mrope_section=(4, 2, 2),
-            bos_token_id=504,
-            eos_token_id=505,
-        ),
-        depth=dict(input="none", start_token_id=506, end_token_id=507, pad_token_id=508),
-        image_token_id=500,
-        video_token_id=501,
-        vision_start_token_id=502,
-        vision_end_token_id=503,
-    )
 
 
 def _corrupt(folder: Path, pattern: str, how: str) -> None:
@@ -115,7 +76,9 @@ def ws(tmp_path_factory) -> dict[str, str]:
     """Every file the probes need, made once: tiny model folders (sound and damaged), a synthetic data set, a
     detections workspace, a bench."""
     root = tmp_path_factory.mktemp("bad_inputs")
-    config = tiny_config()
+    # A plain Qwen3-VL with one vision block and one decoder layer: only its files matter (zero weights, damaged).
+    one_layer = dict(vision={"depth": 1, "deepstack_visual_indexes": (0,)}, text={"num_hidden_layers": 1})
+    config = tiny_config(**one_layer, depth={"input": "none"})
     shapes = nn.unbox(jax.eval_shape(lambda: init_params(config, jax.random.key(0))))
     params = jax.tree.map(lambda leaf: np.zeros(leaf.shape, np.float32), shapes)
     hf = checkpoint.save_hf_folder(config, params, root / "hf")
@@ -230,7 +193,7 @@ def test_probe_is_a_named_one_line_error(ws, capsys, name, command, message):
     command = command.replace("DEVICES_PLUS_1", str(jax.device_count() + 1))
     if "DEVICES" in name and jax.device_count() == 1:
         pytest.skip("every batch divides a single device")
-    rc, err = run(shlex.split(command.format(**ws, name=name.removeprefix("build_"))), capsys)
+    rc, err = run_cli(shlex.split(command.format(**ws, name=name.removeprefix("build_"))), capsys)
     assert rc == 2, err
     assert "Traceback" not in err
     last = err.strip().splitlines()[-1]
@@ -246,7 +209,7 @@ def test_debug_flag_and_env_show_the_traceback(ws, capsys, monkeypatch):
     with pytest.raises(bench_lib.BenchError):
         cli.main(argv)
     monkeypatch.setenv("SP_JAX_DEBUG", "0")
-    assert run(argv, capsys)[0] == 2
+    assert run_cli(argv, capsys)[0] == 2
 
 
 # --- 1. convert never deletes what it did not write -------------------------------------------------------------------
@@ -259,20 +222,20 @@ def _hidden(folder: Path) -> list[str]:
 def test_convert_keeps_foreign_data_and_replaces_only_its_own_output(ws, capsys, tmp_path):
     w = Path(ws["W"])
     before = sorted(p.name for p in w.iterdir())
-    assert run(["convert", str(w / "model"), str(w), "--to", "hf"], capsys)[0] == 2
-    assert run(["convert", str(w / "model"), str(w / ".."), "--to", "hf"], capsys)[0] == 2
+    assert run_cli(["convert", str(w / "model"), str(w), "--to", "hf"], capsys)[0] == 2
+    assert run_cli(["convert", str(w / "model"), str(w / ".."), "--to", "hf"], capsys)[0] == 2
     assert sorted(p.name for p in w.iterdir()) == before and checkpoint.is_sp_jax_folder(w / "model")
     assert _hidden(w) == [] and _hidden(w / "model") == [] and not any(".tmp-" in n for n in _hidden(w.parent))
-    assert run(["convert", ws["hf"], ws["foreign"], "--to", "hf"], capsys)[0] == 2
+    assert run_cli(["convert", ws["hf"], ws["foreign"], "--to", "hf"], capsys)[0] == 2
     assert (Path(ws["foreign"]) / "p.txt").read_text() == "keep"
 
     out = tmp_path / "out"
     out.mkdir()  # an empty folder may be written
-    assert run(["convert", ws["hf"], str(out), "--to", "hf"], capsys)[0] == 0
-    assert run(["convert", ws["hf"], str(out), "--to", "sp-jax", "--overwrite"], capsys)[0] == 2  # another kind
+    assert run_cli(["convert", ws["hf"], str(out), "--to", "hf"], capsys)[0] == 0
+    assert run_cli(["convert", ws["hf"], str(out), "--to", "sp-jax", "--overwrite"], capsys)[0] == 2  # another kind
     (out / "notes.txt").write_text("an earlier output keeps its side files until replaced")
-    assert run(["convert", ws["hf"], str(out), "--to", "hf"], capsys)[0] == 2
-    assert run(["convert", ws["hf"], str(out), "--to", "hf", "--overwrite"], capsys)[0] == 0
+    assert run_cli(["convert", ws["hf"], str(out), "--to", "hf"], capsys)[0] == 2
+    assert run_cli(["convert", ws["hf"], str(out), "--to", "hf", "--overwrite"], capsys)[0] == 0
     assert checkpoint.is_hf_folder(out) and not (out / "notes.txt").exists() and _hidden(tmp_path) == []
 
 
@@ -286,12 +249,13 @@ def _ids(d: Path, split: str) -> set[str]:
 
 def test_synth_into_an_earlier_output_is_refused_or_rebuilt_whole(tmp_path, capsys):
     d = tmp_path / "D"
-    assert run(["data", "synth", "--out", str(d), "--scenes", "4", "--size", "32,32"], capsys)[0] == 0
+    assert run_cli(["data", "synth", "--out", str(d), "--scenes", "4", "--size", "32,32"], capsys)[0] == 0
     scenes_before = {q.image for q in bench_lib.load_bench(d / "bench.jsonl")}
-    rc, err = run(["data", "synth", "--out", str(d), "--scenes", "2", "--size", "32,32"], capsys)
+    synth = ["data", "synth", "--out", str(d), "--scenes", "2", "--size", "32,32"]
+    rc, err = run_cli(synth, capsys)
     assert rc == 2 and "--overwrite" in err
     assert {q.image for q in bench_lib.load_bench(d / "bench.jsonl")} == scenes_before  # untouched
-    assert run(["data", "synth", "--out", str(d), "--scenes", "2", "--size", "32,32", "--overwrite"], capsys)[0] == 0
+    assert run_cli([*synth, "--overwrite"], capsys)[0] == 0
     bench_scenes = {Path(q.image).stem for q in bench_lib.load_bench(d / "bench.jsonl")}
     train = tfds_builder.RecordSource(d, "train")
     train_scenes = {train[i]["id"].split(":")[0].split("/")[0] for i in range(len(train))}
@@ -308,7 +272,7 @@ def test_build_ids_never_escape_the_output_folder(ws, tmp_path, capsys):
     before = {p for p in tmp_path.rglob("*")}
     out = det.parent / "out"
     argv = ["data", "build", "--source", "detections", "--input", str(det / "escape.json"), "--out", str(out)]
-    assert run(argv, capsys)[0] == 0
+    assert run_cli(argv, capsys)[0] == 0
     new = {p for p in tmp_path.rglob("*")} - before
     assert new and all(out in p.parents or p == out for p in new), sorted(map(str, new))
     stems = {p.stem for p in (out / "images").iterdir()}
@@ -340,7 +304,7 @@ def test_readme_train_command_reads_the_synth_folder_and_mini_fits_it(ws, tmp_pa
     d = Path(ws["D"])
     for given in (d, d / "tfds" / "spatialpoint" / "1.0.0"):
         argv = ["train", "--config", "configs/mini.py", "--workdir", str(tmp_path / "W"), f"--config.data.path={given}"]
-        assert run(argv, capsys)[0] == 0
+        assert run_cli(argv, capsys)[0] == 0
         assert Path(seen["path"]) == d / "tfds" / "spatialpoint" / "1.0.0" and seen["records"] > 0
     with pytest.raises(UserError, match=r"expected D \(what `sp-jax data synth\|build --out D` wrote\)"):
         tfds_builder.dataset_folder(d / "images", "config.data.path")
@@ -368,7 +332,7 @@ def test_8bit_depth_is_refused_by_every_reader_and_empty_depth_warns(ws, tmp_pat
 def test_all_invalid_depth_warns_on_the_command_line(ws, tmp_path, capsys):
     _png(tmp_path / "zeros.png", np.zeros((30, 40), np.uint16))
     argv = PREDICT.format(**ws).replace(ws["depth16"], str(tmp_path / "zeros.png"))
-    rc, err = run([*shlex.split(argv), "--depth-scale=-1"], capsys)  # stops after reading the depth
+    rc, err = run_cli([*shlex.split(argv), "--depth-scale=-1"], capsys)  # stops after reading the depth
     assert rc == 2 and re.search(r"sp-jax: warning: .*zeros.png: only 0.00% of the depth pixels are valid", err)
 
 
@@ -406,8 +370,8 @@ def test_a_bool_is_not_an_int_and_keys_must_exist():
 def test_exported_folders_follow_the_umask(ws, tmp_path, capsys):
     mask = os.umask(0o022)
     try:
-        assert run(["convert", ws["hf"], str(tmp_path / "spj"), "--to", "sp-jax"], capsys)[0] == 0
-        assert run(["convert", str(tmp_path / "spj"), str(tmp_path / "hf"), "--to", "hf"], capsys)[0] == 0
+        assert run_cli(["convert", ws["hf"], str(tmp_path / "spj"), "--to", "sp-jax"], capsys)[0] == 0
+        assert run_cli(["convert", str(tmp_path / "spj"), str(tmp_path / "hf"), "--to", "hf"], capsys)[0] == 0
         with files.atomic_folder(tmp_path / "plain") as tmp:
             (tmp / "f.txt").write_text("x")
     finally:

@@ -69,7 +69,7 @@ def test_train_step_bench(capsys):
 
 
 def test_decode_bench(capsys):
-    r = run_bench("decode", capsys, "--warmup", "1", "--repeats", "1", "--batches", "1,16")
+    r = run_bench("decode", capsys, "--warmup", "0", "--repeats", "1", "--batches", "1,16")
     for batch in ("batch_1", "batch_16"):
         for key in DECODE_KEYS:
             assert positive(r[batch][key]), (batch, key, r[batch][key])

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers import run_cli
 from PIL import Image
 
 from sp_jax import cli
@@ -109,23 +110,14 @@ def _roboafford_src(tmp_path):
     return src
 
 
-def test_bench_roboafford_estimates_depth_with_a_depth_model(tmp_path, depth_model):
+def _bench_roboafford(tmp_path, *depth_args: str) -> list[str]:
+    """`sp-jax bench roboafford` over a fresh two-image source in `tmp_path`, written to `tmp_path/out`."""
     src = _roboafford_src(tmp_path)
-    assert (
-        cli.main(
-            [
-                "bench",
-                "roboafford",
-                "--src",
-                str(src),
-                "--out",
-                str(tmp_path / "out"),
-                "--depth-model",
-                str(depth_model),
-            ]
-        )
-        == 0
-    )
+    return ["bench", "roboafford", "--src", str(src), "--out", str(tmp_path / "out"), *depth_args]
+
+
+def test_bench_roboafford_estimates_depth_with_a_depth_model(tmp_path, depth_model):
+    assert cli.main(_bench_roboafford(tmp_path, "--depth-model", str(depth_model))) == 0
     queries = bench.load_bench(tmp_path / "out" / "bench.jsonl")
     estimator = DepthEstimator(depth_model)
     for q in queries:
@@ -134,27 +126,17 @@ def test_bench_roboafford_estimates_depth_with_a_depth_model(tmp_path, depth_mod
 
 
 def test_bench_roboafford_takes_depth_maps(tmp_path, capsys):
-    src = _roboafford_src(tmp_path)
     (tmp_path / "depth").mkdir()
     maps = [np.random.default_rng(i).integers(1, 65535, (H, W), dtype=np.uint16) for i in range(2)]
     for i, d in enumerate(maps):
         Image.fromarray(d).save(tmp_path / "depth" / f"{i:02d}.png")
-    args = [
-        "bench",
-        "roboafford",
-        "--src",
-        str(src),
-        "--out",
-        str(tmp_path / "out"),
-        "--depth",
-        str(tmp_path / "depth"),
-    ]
+    args = _bench_roboafford(tmp_path, "--depth", str(tmp_path / "depth"))
     assert cli.main(args) == 0
     for q, d in zip(bench.load_bench(tmp_path / "out" / "bench.jsonl"), maps, strict=True):
         np.testing.assert_array_equal(bench.load_depth(q, "depth"), d)
     Image.fromarray(np.zeros((H, W), np.uint8)).save(tmp_path / "depth" / "01.png")  # 8-bit: not millimetres
-    assert cli.main(args) == 2
-    assert "01.png: expected a single-channel 16-bit PNG in mm" in capsys.readouterr().err
+    rc, err = run_cli(args, capsys)
+    assert rc == 2 and "01.png: expected a single-channel 16-bit PNG in mm" in err
 
 
 def test_data_build_lifts_rgb_only_records_with_estimated_depth(tmp_path, depth_model):

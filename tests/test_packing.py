@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import tiny_lm
 from jax.sharding import NamedSharding, PartitionSpec
 
 from sp_jax import sharding
@@ -223,39 +224,6 @@ def test_packed_grad_accumulation_on_an_8_device_mesh_equals_one_by_one_unpacked
 # ------------------------------------------------------------------------------------------- pipeline and trainer
 
 
-class TinyLM(nn.Module):
-    """Embedding + a patch feature per row: compiles in about a second, reads packed `[B, P, C]` patches."""
-
-    @nn.compact
-    def __call__(self, batch):
-        emb = self.param(
-            "embedding", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vocab", "embed")), (151936, 8)
-        )
-        w = self.param(
-            "kernel", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vit_patch", "vit_embed")), (1536, 8)
-        )
-        pixels = batch.rgb["pixel_values"]
-        feature = jnp.tanh(pixels.reshape(pixels.shape[0], -1, 1536) @ w).mean(1)  # [B, 8]
-        return emb[batch.input_ids] + feature[:, None]
-
-    def logits(self, h):
-        return h @ self.variables["params"]["embedding"].T
-
-
-def tiny_model():
-    m = TinyLM()
-    ids = np.zeros((1, 4), np.int32)
-    example = batch_lib.Batch(
-        input_ids=ids, attention_mask=ids, positions=ids[None], rgb={"pixel_values": np.zeros((1, 4, 1536), np.float32)}
-    )
-    return adapter.ModelFns(
-        init=lambda rng: {"language_model": m.init(rng, example)["params"]},
-        hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
-        head=lambda p: {"embedding": p["language_model"]["embedding"]},
-        logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
-    )
-
-
 @pytest.fixture(scope="module")
 def packed_config(tmp_path_factory):
     samples = [dict(r, kind="touchable", subtype="object pointing", points=[[1, 2, 3]], meta={}) for r in RECORDS[:12]]
@@ -296,7 +264,7 @@ def test_trainer_logs_utilisation_and_counts_epochs_in_packed_rows(packed_config
     assert data.samples_per_row >= 2  # measured: several samples per row
     total = trainer.stage_steps(c, data.num_records, data.samples_per_row)
     assert total == int(np.ceil(12 / (2 * data.samples_per_row)))
-    result = trainer.train(c, tmp_path, model=tiny_model(), data=data)
+    result = trainer.train(c, tmp_path, model=tiny_lm(), data=data)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(1, total + 1)) and result.history
     probe, _ = pipeline.make_iterator(c.data, RGB_CFG, batch_size=2)

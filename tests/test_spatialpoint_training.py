@@ -8,12 +8,10 @@ test_trainer.py runs the whole two-stage recipe on this model (slow); test_train
 import jax
 import numpy as np
 import pytest
+from helpers import mini_batch
 
 from sp_jax import sharding
-from sp_jax import tokenizer as tokenizer_lib
 from sp_jax.configs import common, mini
-from sp_jax.input_pipeline import processor as processor_lib
-from sp_jax.models import batch as batch_lib
 from sp_jax.models.adapter import build_model
 from sp_jax.train import optim
 from sp_jax.train import state as state_lib
@@ -24,27 +22,7 @@ MESH = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
 
 @pytest.fixture(scope="module")
 def batch():
-    """Two samples through the processor and collate, at the mini config's static sizes, as a [1, ...] stack."""
-    c = mini.get_config()
-    cfg = common.model_config_from(c)
-    size = c.data.image_size
-    proc = processor_lib.Processor(
-        cfg,
-        processor_lib.ProcessorConfig(image_size=(size, size), max_length=c.data.seq_len),
-        tokenizer_lib.load_tokenizer(),
-    )
-    rng = np.random.default_rng(0)
-    examples = [
-        proc(
-            rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-            rng.integers(300, 5000, (size, size), dtype=np.uint16),
-            f"Point at object {i}.",
-            answer,
-        )
-        for i, answer in enumerate(["[(107, 53, 1000)]", "[(207, 103, 1001), (12, 900, 4000)]"])
-    ]
-    patches = sum(e["rgb"]["pixel_values"].shape[0] for e in examples)
-    return batch_lib.stack([processor_lib.collate(examples, cfg.vision, c.data.seq_len, patches)])
+    return mini_batch()
 
 
 def setup(c, rules):

@@ -16,12 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import tiny_lm
 
 from sp_jax.configs import common, mini
 from sp_jax.eval import run as eval_run
 from sp_jax.input_pipeline import tfds_builder
-from sp_jax.models.adapter import ModelFns, build_model
-from sp_jax.models.batch import Batch
+from sp_jax.models.adapter import build_model
 from sp_jax.train import checkpoint, trainer
 from sp_jax.train.state import state_layout
 
@@ -57,41 +57,6 @@ def config(data_path, **train):
     return c
 
 
-class TinyLM(nn.Module):
-    """Embedding + RGB patch features: compiles in about a second, exercises the trainer on real batches."""
-
-    poison: bool = False
-
-    @nn.compact
-    def __call__(self, batch):
-        emb = self.param(
-            "embedding", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vocab", "embed")), (151936, 8)
-        )
-        w = self.param(
-            "kernel", nn.with_logical_partitioning(nn.initializers.normal(0.1), ("vit_patch", "vit_embed")), (1536, 8)
-        )
-        h = emb[batch.input_ids] + jnp.tanh(batch.rgb["pixel_values"] @ w).mean(0)
-        return h * jnp.nan if self.poison else h
-
-    def logits(self, h):
-        return h @ self.variables["params"]["embedding"].T
-
-
-def tiny(poison=False) -> ModelFns:
-    m = TinyLM(poison)
-    return ModelFns(
-        init=lambda rng: {"language_model": m.init(rng, _example())["params"]},
-        hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
-        head=lambda p: {"embedding": p["language_model"]["embedding"]},
-        logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
-    )
-
-
-def _example():
-    ids = np.zeros((1, 4), np.int32)
-    return Batch(ids, ids, np.zeros((3, 1, 4), np.int32), rgb={"pixel_values": np.zeros((4, 1536), np.float32)})
-
-
 def read_jsonl(path):
     last = {}
     for line in path.read_text().splitlines():
@@ -103,7 +68,7 @@ def read_jsonl(path):
 def test_metrics_files_and_resume_from_workdir(data_path, tmp_path):
     c = config(data_path, ckpt_every=2, log_every=1)
     c.stage2.num_steps = 3
-    result = trainer.train(c, tmp_path, model=tiny())
+    result = trainer.train(c, tmp_path, model=tiny_lm())
     rows = read_jsonl(tmp_path / "metrics.jsonl")
     assert sorted(rows) == [1, 2, 3]
     keys = ("loss", "token_accuracy", "grad_norm", "lr", "step_time", "tokens_per_s", "mfu", "batch_crc32")
@@ -114,7 +79,7 @@ def test_metrics_files_and_resume_from_workdir(data_path, tmp_path):
     assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() == 3
 
     c.stage2.num_steps = 5  # a longer run in the same workdir continues at step 4
-    result = trainer.train(c, tmp_path, model=tiny())
+    result = trainer.train(c, tmp_path, model=tiny_lm())
     assert [h["step"] for h in result.history] == [4, 5] and int(result.state.step) == 5
 
 
@@ -122,28 +87,28 @@ def test_nan_loss_names_the_step_and_saves_nothing(data_path, tmp_path):
     c = config(data_path, ckpt_every=1)
     c.stage2.num_steps = 3
     with pytest.raises(FloatingPointError, match="step 1: non-finite loss"):
-        trainer.train(c, tmp_path, model=tiny(poison=True))
+        trainer.train(c, tmp_path, model=tiny_lm(poison=True))
     assert checkpoint.Checkpointer(tmp_path / "checkpoints").latest_step() is None
 
 
 def test_resume_refuses_to_cross_stages_and_stage_errors(data_path, tmp_path):
     c = config(data_path)
     c.stage2.num_steps = 1
-    trainer.train(c, tmp_path, model=tiny())
+    trainer.train(c, tmp_path, model=tiny_lm())
     spatial = mini.get_config()  # a SpatialPoint stage 1 on top of that stage-2 workdir
     spatial.data.path = data_path
     with pytest.raises(ValueError, match="holds a stage-2 checkpoint .* cannot cross stages"):
-        trainer.train(spatial, tmp_path, model=tiny())
+        trainer.train(spatial, tmp_path, model=tiny_lm())
     with pytest.raises(ValueError, match="RGB-only"):
-        trainer.train(config(data_path, stage=1), tmp_path / "s1", model=tiny())
+        trainer.train(config(data_path, stage=1), tmp_path / "s1", model=tiny_lm())
     spatial.train.stage = 2
     with pytest.raises(ValueError, match="stage 2 needs config.train.init_from"):
-        trainer.train(spatial, tmp_path / "s2", model=tiny())
+        trainer.train(spatial, tmp_path / "s2", model=tiny_lm())
     too_long = config(data_path)
     too_long.data.max_answer_tokens = 4
     # Caught when the pipeline starts, naming the record, not at the step that meets it.
     with pytest.raises(ValueError, match=r"record '.*': its answer is \d+ tokens .*max_answer_tokens = 4"):
-        trainer.train(too_long, tmp_path / "long", model=tiny())
+        trainer.train(too_long, tmp_path / "long", model=tiny_lm())
 
 
 def test_stage_steps_from_epochs_or_num_steps(data_path):
@@ -182,16 +147,16 @@ def test_interrupted_run_resumes_bitwise_exact(data_path, tmp_path):
     c.mesh.update(data=2, fsdp=1, tensor=4)
     c.stage2.update(num_steps=-1, epochs=3.0)
     c.optim.warmup_frac = 0.0
-    reference = trainer.train(c, tmp_path / "ref", model=tiny(), hooks=[interrupt_at(-1)])
+    reference = trainer.train(c, tmp_path / "ref", model=tiny_lm(), hooks=[interrupt_at(-1)])
     assert [h["step"] for h in reference.history] == [1, 2, 3, 4, 5, 6]
     # The cosine schedule spans exactly the stage's 6 steps (no warmup, end lr 0): step s runs at lr(s - 1).
     expected = [c.optim.lr * 0.5 * (1 + np.cos(np.pi * s / 6)) for s in range(6)]
     np.testing.assert_allclose([h["lr"] for h in reference.history], expected, rtol=1e-6)
 
     with pytest.raises(Interrupted):
-        trainer.train(c, tmp_path / "run", model=tiny(), hooks=[interrupt_at(5)])
+        trainer.train(c, tmp_path / "run", model=tiny_lm(), hooks=[interrupt_at(5)])
     assert checkpoint.Checkpointer(tmp_path / "run" / "checkpoints").latest_step() == 3
-    resumed = trainer.train(c, tmp_path / "run", model=tiny(), hooks=[interrupt_at(-1)])
+    resumed = trainer.train(c, tmp_path / "run", model=tiny_lm(), hooks=[interrupt_at(-1)])
     assert [h["step"] for h in resumed.history] == [4, 5, 6]
 
     a, b = read_jsonl(tmp_path / "ref" / "metrics.jsonl"), read_jsonl(tmp_path / "run" / "metrics.jsonl")
