@@ -6,23 +6,14 @@ with HF / PyTorch / float64 references at 1e-4 and tighter) run at "highest"; on
 (`test_model.py::test_logits_match_hf_at_default_precision` checks it); on GPU/TPU only "highest" meets those
 tolerances. Module-scoped fixtures are built before this function-scoped setting applies (the same bits on CPU).
 
-Time (docs/testing.md): one XLA compilation cache per test session, in a fresh temporary folder that the pytest workers
-and the `sp-jax` subprocesses the tests start share through the environment, so a program compiled again (a second
-`train` call in one workdir, a resumed run, the demo's rerun) is loaded instead; it is removed at the end. The files
-that take longest are collected first, so that `tests/run.sh` (`--dist loadfile --no-loadscope-reorder`) starts them
-first and the two workers finish together.
+Time (docs/testing.md): the files that take longest are collected first, so that `tests/run.sh` (`--dist loadfile
+--no-loadscope-reorder`) starts them first and no worker is left running one of them alone at the end.
 """
 
 import os
-import shutil
-import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # the controller makes it; the workers inherit it
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="sp-jax-tests-xla-cache-")
-    os.environ["SP_JAX_TESTS_OWN_CACHE"] = "1"
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -56,8 +47,3 @@ LONGEST_FIRST = (
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
-
-
-def pytest_unconfigure(config):
-    if not hasattr(config, "workerinput") and os.environ.get("SP_JAX_TESTS_OWN_CACHE"):  # the controller, last
-        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
