@@ -134,6 +134,9 @@ def base_config() -> ml_collections.ConfigDict:
             "eval_every": 0,  # 0 = no periodic bench evaluation
             "eval_bench": "",
             "peak_flops": 0.0,  # per device, for MFU; 0 = look the device up (or measure it on CPU)
+            # True: the LM-head rows of token ids the training data contains train on their own; all others are tied
+            # to one shared row (the exact full-vocabulary loss of that model, at N + 1 instead of V head rows).
+            "vocab_rows": False,
         }
     )
     return c

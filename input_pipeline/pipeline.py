@@ -22,6 +22,7 @@ from typing import Any
 
 import grain
 import ml_collections
+import numpy as np
 
 from sp_jax.input_pipeline import packing, tfds_builder
 from sp_jax.input_pipeline import processor as processor_lib
@@ -173,6 +174,18 @@ def check_answer_budget(
     return counts[longest]
 
 
+def data_vocabulary(
+    data_config: ml_collections.ConfigDict, model_config: ModelConfig, tokenizer: Any = None
+) -> np.ndarray:
+    """Every token id the examples of `data_config`'s split contain (`Processor.text_token_ids`), sorted [N]: the
+    vocabulary rows `train.vocab_rows` trains. Reads the texts only (no image is decoded)."""
+    processor = processor_lib.Processor(
+        model_config, processor_lib.ProcessorConfig.for_training(data_config), tokenizer
+    )
+    texts = tfds_builder.RecordSource(data_config.path, data_config.split).texts()
+    return processor.text_token_ids([q for _, q, _ in texts], [a for _, _, a in texts])
+
+
 def make_iterator(
     data_config: ml_collections.ConfigDict,
     model_config: ModelConfig,
@@ -196,7 +209,7 @@ def make_iterator(
         model_config, processor_lib.ProcessorConfig.for_training(data_config), tokenizer
     )
     source = tfds_builder.RecordSource(data_config.path, data_config.split)
-    check_answer_budget(source.answers(), processor, data_config.max_answer_tokens)
+    check_answer_budget([(i, a) for i, _, a in source.texts()], processor, data_config.max_answer_tokens)
     if shard_index is None or shard_count is None:
         shard = grain.sharding.ShardByJaxProcess()
         shard_index, shard_count = shard.shard_index, shard.shard_count

@@ -272,6 +272,19 @@ class Processor:
         """Per answer, the tokens its example supervises: the answer's tokens and its `<|im_end|>`."""
         return [len(ids) + 1 for ids in self.tokenizer(list(answers)).input_ids] if answers else []
 
+    def text_token_ids(self, instructions: Sequence[str], answers: Sequence[str]) -> np.ndarray:
+        """Sorted token ids [N] that examples of these instructions and answers contain, images aside (their
+        placeholder ids and the pad id are included), without processing any image: the same tokenizer calls as
+        `__call__`."""
+        ids = {self.pad_id, self.im_end_id, self.model_config.image_token_id, *self._newline_ids}
+        if self.depth_enabled:
+            ids.add(self.model_config.depth.pad_token_id)
+        for seq in self.tokenizer([self.prompt_text(q) for q in sorted(set(instructions))]).input_ids:
+            ids.update(seq)
+        for seq in self.tokenizer(sorted(set(answers))).input_ids if answers else []:
+            ids.update(seq)
+        return np.asarray(sorted(ids), np.int64)
+
     def _expand(self, ids: list[int], token_id: int, count: int) -> list[int]:
         """Replace the single placeholder `token_id` in `ids` by `count` copies (as HF's processor does in text)."""
         at = ids.index(token_id)

@@ -337,15 +337,15 @@ class RecordSource:
             raise RecordError(f"record at position {index} in {self.file_of(index)}: unreadable ({e})") from e
         return decode_record(raw, where=self.file_of(index))
 
-    def answers(self) -> list[tuple[str, str]]:
-        """`(id, answer)` of every record, without decoding any image (for checks over the whole split)."""
+    def texts(self) -> list[tuple[str, str, str]]:
+        """`(id, question, answer)` of every record, without decoding any image (for checks over the whole split)."""
         out = []
         for index in range(len(self)):
             try:
                 raw = self._source[index]
             except Exception as e:  # as in __getitem__
                 raise RecordError(f"record at position {index} in {self.file_of(index)}: unreadable ({e})") from e
-            out.append((_text(raw.get("id", "<no id>")), _text(raw.get("answer", ""))))
+            out.append(tuple(_text(raw.get(k, d)) for k, d in (("id", "<no id>"), ("question", ""), ("answer", ""))))
         return out
 
     def __repr__(self) -> str:

@@ -176,6 +176,46 @@ def lm_head_params(config: ModelConfig, params: dict[str, Any]) -> dict[str, Any
     return {"lm_head": params["lm_head"]}
 
 
+def _head_table(config: ModelConfig) -> tuple[tuple[str, ...], int]:
+    """Path of the LM head's vocabulary table and its vocabulary axis: `embedding` [V, D] when tied, `kernel` [D, V]."""
+    if config.tie_word_embeddings:
+        return ("language_model", "embed_tokens", "embedding"), 0
+    return ("lm_head", "kernel"), 1
+
+
+def lm_head_rows(config: ModelConfig, head: dict[str, Any], ids: np.ndarray) -> dict[str, Any]:
+    """`lm_head_params`' subtree cut to the vocabulary rows `ids` [N]: the head of `config` with `vocab_size` N
+    (`SpatialPointModel(config.replace(text={"vocab_size": N})).logits` reads it)."""
+    path, axis = _head_table(config)
+    table = head
+    for key in path:
+        table = table[key]
+    rows = jnp.take(table, jnp.asarray(ids), axis=axis)
+    for key in reversed(path):
+        rows = {key: rows}
+    return rows
+
+
+def tie_vocab_rows(config: ModelConfig, params: dict[str, Any], keep: np.ndarray, shared: int) -> dict[str, Any]:
+    """`params` with every row of the LM head's vocabulary table outside the token ids `keep` set to row `shared`
+    (tied: the input embeddings too), so that they all have one logit."""
+    path, axis = _head_table(config)
+    out = dict(params)
+    parent = out
+    for key in path[:-1]:
+        parent[key] = dict(parent[key])
+        parent = parent[key]
+    table = parent[path[-1]]
+    kept = np.zeros(table.shape[axis], bool)
+    kept[keep] = True
+    row = jnp.take(table, shared, axis=axis)
+    if axis == 0:
+        parent[path[-1]] = jnp.where(jnp.asarray(kept)[:, None], table, row[None, :])
+    else:
+        parent[path[-1]] = jnp.where(jnp.asarray(kept)[None, :], table, row[:, None])
+    return out
+
+
 class SpatialPointModel(nn.Module):
     """Parameters `visual/`, `language_model/`, untied `lm_head/` and, with a dual depth tower, `depth_visual/`."""
 

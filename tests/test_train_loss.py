@@ -39,7 +39,7 @@ def reference(w, hidden, mask, targets):
 
 def chunked(w, hidden, mask, targets, groups, chunk):
     rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups, chunk)
-    return loss.chunked_cross_entropy(logits_fn, chunk, {"w": w}, rows, t, weights, counts)
+    return loss.chunked_cross_entropy(logits_fn, chunk, 0, {"w": w}, rows, t, weights, counts)
 
 
 def test_supervised_rows_gathers_each_group_in_order(inputs):
@@ -84,9 +84,9 @@ def test_chunks_holding_only_padding_are_never_computed(inputs):
     rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups=1, chunk=4)
     assert int(counts[0]) == 14  # 4 chunks used out of 10
     poisoned = rows.at[:, 16:].set(jnp.nan)  # a computed chunk would turn the sums (and gradients) into NaN
-    ce, _ = loss.chunked_cross_entropy(logits_fn, 4, {"w": w}, poisoned, t, weights, counts)
+    ce, _ = loss.chunked_cross_entropy(logits_fn, 4, 0, {"w": w}, poisoned, t, weights, counts)
     assert float(ce) == pytest.approx(float(reference(w, hidden, mask, targets)[0]), rel=1e-6)
-    g = jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 4, {"w": w}, r, t, weights, counts)[0])(poisoned)
+    g = jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 4, 0, {"w": w}, r, t, weights, counts)[0])(poisoned)
     assert np.isfinite(np.asarray(g)).all() and not np.any(g[:, 14:])
 
 
@@ -102,9 +102,9 @@ def test_rows_not_a_multiple_of_the_chunk_are_refused(inputs):
     hidden, w, mask, targets = inputs
     rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups=2, chunk=4)  # N = 20 rows
     with pytest.raises(ValueError, match="20 rows per shard group are not a multiple of the chunk 3"):
-        loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, rows, t, weights, counts)
+        loss.chunked_cross_entropy(logits_fn, 3, 0, {"w": w}, rows, t, weights, counts)
     with pytest.raises(ValueError, match="not a multiple of the chunk 3"):  # the gradient path checks too
-        jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, {"w": w}, r, t, weights, counts)[0])(rows)
+        jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, 0, {"w": w}, r, t, weights, counts)[0])(rows)
 
 
 def test_bf16_hidden_states_get_bf16_gradients_through_a_bf16_model(inputs):
@@ -122,3 +122,39 @@ def test_bf16_hidden_states_get_bf16_gradients_through_a_bf16_model(inputs):
     assert g_scale.dtype == jnp.float32 and g_w.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(g_w), np.asarray(want[1]), rtol=0.05, atol=0.05)
     np.testing.assert_allclose(np.asarray(g_scale), np.asarray(want[0]), rtol=0.05, atol=0.5)
+
+
+def test_tied_absent_rows_give_the_full_vocabulary_loss(inputs):
+    """A head cut to the rows `ids` plus one column for the `absent` rows tied to one shared row equals the full
+    head with those rows tied: cross-entropy, correct count (a tied row can be the argmax) and the gradients of the
+    hidden rows, the kept rows and the shared row (the sum over the rows tied to it)."""
+    hidden, w, mask, targets = inputs
+    ids = np.unique(np.concatenate([np.asarray(targets).reshape(-1), [3, 7]]))
+    absent = np.setdiff1d(np.arange(V), ids)
+    # Every kept row has logit -1 against the hidden row at (3, 4) and the shared row +1: there it is the maximum.
+    h0 = hidden[3, 4]
+    kept = w[ids] - ((w[ids] @ h0 + 1.0) / (h0 @ h0))[:, None] * h0[None]
+    shared = h0 / (h0 @ h0)
+    lookup = np.zeros(V, np.int32)
+    lookup[ids] = np.arange(len(ids))
+
+    def full_table(kept, shared):
+        return jnp.zeros_like(w).at[ids].set(kept).at[absent].set(shared)
+
+    def cut(kept, shared, h):
+        rows, t, weights, counts = loss.supervised_rows(h, mask, jnp.asarray(lookup)[targets], 2, 3)
+        head = {"w": jnp.concatenate([kept, shared[None]])}
+        return loss.chunked_cross_entropy(logits_fn, 3, len(absent), head, rows, t, weights, counts)
+
+    ce, correct = cut(kept, shared, hidden)
+    ref_ce, ref_correct = reference(full_table(kept, shared), hidden, mask, targets)
+    np.testing.assert_allclose(ce, ref_ce, rtol=1e-6)
+    assert float(correct) == float(ref_correct)
+    top = np.asarray(jnp.argmax(jnp.einsum("bth,vh->btv", hidden, full_table(kept, shared)), -1))[np.asarray(mask) > 0]
+    assert np.isin(top, ids).any() and not np.isin(top, ids).all()
+    grads = jax.grad(lambda k, r, h: cut(k, r, h)[0], argnums=(0, 1, 2))(kept, shared, hidden)
+    ref = jax.grad(lambda k, r, h: reference(full_table(k, r), h, mask, targets)[0], argnums=(0, 1, 2))(
+        kept, shared, hidden
+    )
+    for g, r in zip(grads, ref, strict=True):
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6)

@@ -10,6 +10,9 @@ With V = 151936 the LM head dominates a small model's step, and answers are shor
    gradient w.r.t. the hidden rows and the head weights is computed right there from `softmax - onehot`, so
    `[rows, V]` logits never exist for more than one chunk and the backward pass only scales the stored gradients
    (the "fused linear cross-entropy" of Liger / vocab tiling in MaxText).
+3. With a head cut to the rows a data set uses (`models.adapter.VocabRows`), the last column of the logits is the one
+   logit of `absent` vocabulary rows tied to one shared row: it enters the log-sum-exp and the softmax `absent` times
+   (as `logit + log(absent)`), the argmax of "correct" once.
 
 Einsum letters: G batch shards, N rows per shard, C rows per chunk, H hidden, V vocabulary.
 """
@@ -56,6 +59,7 @@ def supervised_rows(
 def _chunk_loop(
     logits_fn: LogitsFn,
     chunk: int,
+    absent: int,
     head: Any,
     rows: jax.Array,
     targets: jax.Array,
@@ -87,12 +91,15 @@ def _chunk_loop(
         logits32 = logits.astype(jnp.float32)  # CE in fp32 even under bf16 compute
         # One exp pass serves the log-sum-exp and the softmax; "correct" compares with the max the lse needs anyway
         # (an argmax would be one more pass over [G, C, V]).
+        best = jnp.max(logits32, axis=-1)
+        if absent:  # the last column stands for `absent` rows with that logit each
+            logits32 = logits32.at[..., -1].add(jnp.log(jnp.float32(absent)))
         top = jnp.max(logits32, axis=-1, keepdims=True)
         exp = jnp.exp(logits32 - top)
         total = jnp.sum(exp, axis=-1, keepdims=True)
         target_logit = jnp.take_along_axis(logits32, t_c[..., None], axis=-1)[..., 0]
         ce_sum = ce_sum + jnp.sum((top[..., 0] + jnp.log(total[..., 0]) - target_logit) * w_c)
-        correct_sum = correct_sum + jnp.sum((target_logit >= top[..., 0]) * w_c)
+        correct_sum = correct_sum + jnp.sum((target_logit >= best) * w_c)
         if grad_head or grad_rows:
             # d CE / d logits = softmax - onehot(target), per row times its weight.
             d_logits = exp * (w_c[..., None] / total)
@@ -108,10 +115,11 @@ def _chunk_loop(
     return jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
 def chunked_cross_entropy(
     logits_fn: LogitsFn,
     chunk: int,
+    absent: int,
     head: Any,
     rows: jax.Array,
     targets: jax.Array,
@@ -121,24 +129,37 @@ def chunked_cross_entropy(
     """(sum of `weights · CE(logits_fn(head, rows), targets)`, sum of `weights · [target has the largest logit]`).
 
     rows [G, N, H] with each group's `counts[g]` used rows first (`supervised_rows`), targets / weights [G, N].
+    `absent` > 0: the last column of `logits_fn`'s output is the logit of `absent` vocabulary rows tied to one row
+    (targets are never among them).
     Differentiable w.r.t. `head` and `rows` (the correct count has zero gradient).
     """
-    ce_sum, correct_sum, _, _ = _chunk_loop(logits_fn, chunk, head, rows, targets, weights, counts, False, False)
+    ce_sum, correct_sum, _, _ = _chunk_loop(
+        logits_fn, chunk, absent, head, rows, targets, weights, counts, False, False
+    )
     return ce_sum, correct_sum
 
 
-def _forward(logits_fn, chunk, head, rows, targets, weights, counts):
+def _forward(logits_fn, chunk, absent, head, rows, targets, weights, counts):
     # symbolic_zeros: each argument leaf arrives as CustomVJPPrimal(value, perturbed); unperturbed gradients are skipped
     is_primal = lambda x: isinstance(x, jax.custom_derivatives.CustomVJPPrimal)
     head_value = jax.tree.map(lambda p: p.value, head, is_leaf=is_primal)
     grad_head = any(p.perturbed for p in jax.tree.leaves(head, is_leaf=is_primal))
     ce_sum, correct_sum, d_head, d_rows = _chunk_loop(
-        logits_fn, chunk, head_value, rows.value, targets.value, weights.value, counts.value, grad_head, rows.perturbed
+        logits_fn,
+        chunk,
+        absent,
+        head_value,
+        rows.value,
+        targets.value,
+        weights.value,
+        counts.value,
+        grad_head,
+        rows.perturbed,
     )
     return (ce_sum, correct_sum), (d_head, d_rows, head_value)
 
 
-def _backward(logits_fn, chunk, residuals, cotangents):
+def _backward(logits_fn, chunk, absent, residuals, cotangents):
     d_head, d_rows, head = residuals
     g = cotangents[0]  # the correct count is piecewise constant
     if isinstance(g, jax.custom_derivatives.SymbolicZero):
@@ -158,8 +179,12 @@ def loss_sums(fns: ModelFns, params: Any, batch: Batch, groups: int, chunk: int)
     teacher-forced answer loss too), with token and correct counts.
 
     `groups`: batch shards (the supervised rows are gathered within each); `chunk`: LM-head rows per shard at once.
+    With `fns.vocab` the head covers only the data set's rows; targets become their columns in it.
     """
     hidden = fns.hidden(params, batch)
-    rows, targets, weights, counts = supervised_rows(hidden, batch.loss_mask, batch.targets, groups, chunk)
-    ce, correct = chunked_cross_entropy(fns.logits, chunk, fns.head(params), rows, targets, weights, counts)
+    targets, absent = batch.targets, 0
+    if fns.vocab is not None:
+        targets, absent = fns.vocab.index(targets), fns.vocab.absent
+    rows, targets, weights, counts = supervised_rows(hidden, batch.loss_mask, targets, groups, chunk)
+    ce, correct = chunked_cross_entropy(fns.logits, chunk, absent, fns.head(params), rows, targets, weights, counts)
     return ce, {"tokens": jnp.sum(weights), "correct": correct}

@@ -95,6 +95,8 @@ def make_train_step(
         updates, opt_state = opt.tx.update(grads, state.opt_state, state.params)
         # Frozen leaves are passed through untouched (not `p + 0`), so they stay bit-identical and alias the input.
         params = jax.tree.map(lambda p, u, t: p + u.astype(p.dtype) if t else p, state.params, updates, opt.trainable)
+        # A cut head (`train.vocab_rows`) trains the shared row; the rows tied to it follow.
+        params = fns.keep_vocab(params)
         metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
         # Per part of the model (towers, mergers, DeepStack, LM, embedding): what the loss asks of it and what moves.
         metrics.update(group_norms("grad_norm", grads) | group_norms("update_norm", updates))

@@ -54,6 +54,7 @@ class Data:
     iterator: Iterator[Batch]
     num_records: int
     samples_per_row: float = 1.0  # packed batches: mean samples per row (an epoch is num_records / this rows)
+    vocab: np.ndarray | None = None  # `train.vocab_rows`: the token ids the split's examples contain [N]
 
 
 @dataclasses.dataclass
@@ -80,8 +81,9 @@ def maybe_initialize_distributed() -> None:
 def pipeline_data(config: ml_collections.ConfigDict, model_cfg: ModelConfig, micro_batch: int) -> Data:
     """The grain pipeline of `config.data` for this process (`micro_batch` sequences per host batch)."""
     it, n = pipeline.make_iterator(config.data, model_cfg, batch_size=micro_batch)
+    vocab = pipeline.data_vocabulary(config.data, model_cfg) if config.train.get("vocab_rows", False) else None
     if not config.data.get("packing", False):
-        return Data(iterator=it, num_records=n)
+        return Data(iterator=it, num_records=n, vocab=vocab)
     # Packed: how many samples a row holds, measured on the first batches of a separate iterator (same seed: the same
     # estimate on every run and resume), gives the length of an epoch in steps.
     probe_config = config.data.copy_and_resolve_references()
@@ -90,7 +92,7 @@ def pipeline_data(config: ml_collections.ConfigDict, model_cfg: ModelConfig, mic
     probe_batches = [next(probe) for _ in range(PROBE_BATCHES)]
     rows = sum(b.input_ids.shape[0] for b in probe_batches)
     samples = sum(metrics.sample_count(b) for b in probe_batches)
-    return Data(iterator=it, num_records=n, samples_per_row=samples / rows)
+    return Data(iterator=it, num_records=n, samples_per_row=samples / rows, vocab=vocab)
 
 
 def stage_steps(config: ml_collections.ConfigDict, num_records: int, samples_per_row: float = 1.0) -> int:
@@ -248,18 +250,29 @@ def train(
             f"Start stage {stage} in a new workdir with --config.train.init_from={workdir}"
         )
     model_cfg = model_config_from(config)
-    model = model or build_model(model_cfg)
     data = data or pipeline_data(config, model_cfg, micro)
+    if model is None:
+        model = build_model(model_cfg, data.vocab)
+    elif data.vocab is not None:
+        raise UserError("config.train.vocab_rows cuts the project's model's head; it cannot cut a model passed in")
     total = stage_steps(config, data.num_records, data.samples_per_row)
     mesh = sharding.make_mesh(**config.mesh)
     layout = state_layout(model.init, mesh, config.optim, config[f"stage{stage}"].groups, total, tc.seed)
     lead = jax.process_index() == 0
     if lead:
         print(f"stage {stage}: {total} steps, parameter groups:\n{layout.opt.table(layout.abstract_params)}")
+    if lead and model.vocab is not None:
+        print(
+            f"train.vocab_rows: the LM head trains the {len(model.vocab.ids)} token ids of the data; the other "
+            f"{model.vocab.absent} rows are tied to row {model.vocab.shared}"
+        )
     if saved_step is not None:
         state = ckpt.restore(layout.target, data.iterator, saved_step)
     else:
-        state = fresh_state(layout, initial_params(config, model, layout))
+        params = initial_params(config, model, layout)
+        if model.vocab is not None:
+            params = jax.jit(model.keep_vocab, out_shardings=layout.param_shardings, donate_argnums=0)(params)
+        state = fresh_state(layout, params)
     writer = metrics.MetricsWriter(workdir, enabled=lead)
     bar = tqdm(total=total, initial=int(state.step), disable=not lead, desc=f"stage {stage}", dynamic_ncols=True)
     log = _StepLog(config, model_cfg, total, writer, bar, ckpt)

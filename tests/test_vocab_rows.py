@@ -1,0 +1,55 @@
+"""`train.vocab_rows`: the LM head trains only the rows of token ids the data contains, and that is exact.
+
+All rows outside are tied to one shared row at the start and must stay tied; the loss the trainer reports must be the
+full-vocabulary cross-entropy of the model with those rows tied (computed here with the uncut 151936-row head).
+"""
+
+import jax
+import numpy as np
+import pytest
+from test_trainer import config, sample
+
+from sp_jax import sharding
+from sp_jax.configs.common import model_config_from
+from sp_jax.input_pipeline import pipeline, tfds_builder
+from sp_jax.models.adapter import build_model
+from sp_jax.train import loss, trainer
+
+STEPS = 2
+
+
+@pytest.fixture(scope="module")
+def data_path(tmp_path_factory):
+    samples = tfds_builder.samples_source([sample(i) for i in range(8)])
+    return str(tfds_builder.write_dataset(tmp_path_factory.mktemp("data"), {"train": samples}))
+
+
+def test_vocabulary_is_every_token_of_the_examples(data_path):
+    c = config(data_path)
+    model_cfg = model_config_from(c)
+    vocab = pipeline.data_vocabulary(c.data, model_cfg)
+    it, _ = pipeline.make_iterator(c.data, model_cfg, batch_size=8)
+    b = next(it)
+    used = np.union1d(np.asarray(b.input_ids).ravel(), np.asarray(b.targets).ravel())
+    np.testing.assert_array_equal(vocab, used)  # the 8 records fill the batch: nothing more, nothing less
+
+
+def test_rows_outside_stay_tied_and_the_loss_is_the_full_vocabulary_loss(data_path, tmp_path):
+    c = config(data_path, vocab_rows=True, seed=3)
+    c.stage2.num_steps = STEPS
+    model_cfg = model_config_from(c)
+    result = trainer.train(c, tmp_path / "run")
+    vocab = pipeline.data_vocabulary(c.data, model_cfg)
+    table = np.asarray(result.state.params["language_model"]["embed_tokens"]["embedding"])
+    outside = np.setdiff1d(np.arange(table.shape[0]), vocab)
+    initial = build_model(model_cfg, vocab).keep_vocab(sharding.unbox(build_model(model_cfg).init(jax.random.key(3))))
+    shared = initial["language_model"]["embed_tokens"]["embedding"][outside[0]]
+    assert np.all(table[outside] == table[outside[0]])  # still tied
+    assert np.any(table[outside[0]] != shared)  # and the shared row trained
+
+    # Step 1's reported loss = the uncut head's cross-entropy on the tied random init and the first batch.
+    full = build_model(model_cfg)
+    it, _ = pipeline.make_iterator(c.data, model_cfg, batch_size=8)
+    first = next(it)
+    ce, aux = loss.loss_sums(full, initial, first, 1, c.train.logits_chunk)
+    np.testing.assert_allclose(result.history[0]["loss"], float(ce / aux["tokens"]), rtol=1e-5)
