@@ -23,7 +23,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # lr is the paper's multiplier on a fine-tuning lr (~1e-5); on this from-scratch 2e-3 it blew the depth tower's
     # features up from rms 0.7 to 88, so the demo's stage 1 trains the tower at the base lr.
     c.stage1.groups = (("depth_visual/.*", {"lr_mult": 1.0, "name": "depth_tower"}), ("(?!depth_visual/).*", None))
-    # Step counts, not epochs: the demo's budget is wall time (about 0.5 s per step of 8 on 2 cores) whatever --scenes is.
+    # Step counts, not epochs: the budget is wall time (about 0.5 s per step of 8 on 2 cores) whatever --scenes is.
     c.stage1.update(num_steps=40)
     c.stage2.update(num_steps=1500)
     # eval_every: the demo's held-out learning curves (answer CE own / other image, token accuracy, feature rms).
