@@ -5,6 +5,9 @@ sets `jax_default_matmul_precision`). Tests marked `highest_precision` (module-w
 with HF / PyTorch / float64 references at 1e-4 and tighter) run at "highest"; on XLA:CPU the two give the same bits
 (`test_model.py::test_logits_match_hf_at_default_precision` checks it); on GPU/TPU only "highest" meets those
 tolerances. Module-scoped fixtures are built before this function-scoped setting applies (the same bits on CPU).
+
+Time (docs/testing.md): the files that take longest are collected first, so that `tests/run.sh` (`--dist loadfile
+--no-loadscope-reorder`) starts them first and no worker is left running one of them alone at the end.
 """
 
 import os
@@ -23,3 +26,24 @@ def _matmul_precision(request):
             yield
     else:
         yield
+
+
+# The longest files first (measured, docs/testing.md); the others follow in their usual order.
+LONGEST_FIRST = (
+    "test_demo.py",
+    "test_packing.py",
+    "test_trainer.py",
+    "test_bench_smoke.py",
+    "test_spatialpoint_training.py",
+    "test_pipeline.py",
+    "test_checkpoint.py",
+    "test_grounding.py",
+    "test_sharding.py",
+    "test_model.py",
+    "test_vision.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
