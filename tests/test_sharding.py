@@ -196,7 +196,7 @@ def test_train_step_activations_follow_the_rules_and_match_unsharded():
     seen: dict = {}
     with _capture_activations(seen):
         lowered = step.lower(state, stacked)
-        compiled = lowered.compile()  # runs below too: one compile of the sharded step (the probes are compile-only)
+        sharded_step = lowered.compile()  # run below too: one compile of the sharded step (the probes are compile-only)
     text = lowered.as_text()
     compiled = {}
     for name, logical in NAMED_ACTIVATIONS.items():
@@ -211,7 +211,7 @@ def test_train_step_activations_follow_the_rules_and_match_unsharded():
     assert compiled["o_proj input"] == (("fsdp",), (), ("tensor",), ())
     assert compiled["decoder layer output"] == (("fsdp",), (), ())
 
-    got_state, got = compiled(state, stacked)
+    got_state, got = sharded_step(state, stacked)
     np.testing.assert_allclose(float(got["loss"]), float(want["loss"]), rtol=1e-6)
     np.testing.assert_allclose(float(got["grad_norm"]), float(want["grad_norm"]), rtol=1e-5)
     assert float(got["tokens"]) == float(want["tokens"]) == loss_mask.sum()
