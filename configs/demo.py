@@ -1,7 +1,8 @@
 """The CPU main job: a small SpatialPoint whose two stages (40 + 1500 steps of 8 samples) and evaluation on 300 bench
-queries fit in about 20 minutes on 2 cores. The vocabulary stays Qwen's (151936 rows: real token ids are used), but
-the LM head trains only the 130 token ids the synthetic data contains, the other rows tied to one (`train.vocab_rows`,
-exact; docs/architecture.md): the full head was about 60% of each step."""
+queries are sized for about 20 minutes on 2 cores at ~0.5 s per step (not yet measured end to end on a quiet
+machine). The vocabulary stays Qwen's (151936 rows: real token ids are used), but the LM head trains only the 130
+token ids the synthetic data contains, the other rows tied to one (`train.vocab_rows`, exact; docs/architecture.md):
+the full head was about 60% of each step."""
 
 from __future__ import annotations
 
