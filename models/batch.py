@@ -78,7 +78,9 @@ def batch_axes() -> dict[str, int | None]:
 def vision_per_row(images: VisionInputs, stacked: bool = False) -> bool:
     """Whether vision inputs have the per-row layout `[B, P, ...]` (`[A, B, P, ...]` when `stacked`) rather than one
     patch list `[N, ...]`."""
-    return np.ndim(images["segment_ids"]) == 2 + int(stacked)
+    if "segment_ids" in images:  # [B, P] / [N]
+        return np.ndim(images["segment_ids"]) == 2 + int(stacked)
+    return np.ndim(images["pixel_values"]) == 3 + int(stacked)  # [B, P, C] / [N, C]
 
 
 def stack(micro_batches: Sequence[Batch]) -> Batch:
