@@ -182,8 +182,8 @@ def _params(workdir: Path, step: int):
     return jax.tree.map(np.asarray, checkpoint.restore_params(workdir / "checkpoints", target, step=step))
 
 
-# 3 `sp-jax train` launches, each compiling the mini train step: measured 7 min for the 1-process launch alone on
-# the shared 2-core machine at load 15-19 (nice 19); several minutes on a quiet one.
+# 3 `sp-jax train` launches, each compiling the mini train step: 352 s in all on the 2-core machine at load 1.3
+# (passed, 2026-12-15), 7 min for the 1-process launch alone at load 15-19.
 @pytest.mark.slow
 def test_two_processes_train_preempt_resume_and_export_like_one(tmp_path):
     """1 process x 8 devices, then 2 processes x 4 devices: SIGTERM to process 1 alone stops both at the same step
