@@ -91,10 +91,12 @@ def _chunk_loop(
         logits32 = logits.astype(jnp.float32)  # CE in fp32 even under bf16 compute
         # One exp pass serves the log-sum-exp and the softmax; "correct" compares with the max the lse needs anyway
         # (an argmax would be one more pass over [G, C, V]).
-        best = jnp.max(logits32, axis=-1)
-        if absent:  # the last column stands for `absent` rows with that logit each
+        if absent:  # the last column stands for `absent` rows with that logit each; "correct" counts it once
+            best = jnp.max(logits32, axis=-1)
             logits32 = logits32.at[..., -1].add(jnp.log(jnp.float32(absent)))
         top = jnp.max(logits32, axis=-1, keepdims=True)
+        if not absent:
+            best = top[..., 0]
         exp = jnp.exp(logits32 - top)
         total = jnp.sum(exp, axis=-1, keepdims=True)
         target_logit = jnp.take_along_axis(logits32, t_c[..., None], axis=-1)[..., 0]
