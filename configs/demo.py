@@ -15,6 +15,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c = common.base_config()
     c.model.update(common.tiny_model(width=64, vision_layers=2, text_layers=4, deepstack=(0, 1)))
     c.model.tie_word_embeddings = True
+    # The layers unrolled, not scanned: the same parameter tree, and a tiny model's step is small-op bound, so XLA's
+    # fusion across layer boundaries pays (0.41 -> 0.33 s per step of 8, RGB-only, measured with other jobs at nice 19).
+    c.model.runtime.scan_layers = False
     # Synthetic answers reach 66 supervised tokens (4 points + <|im_end|>); 48 stopped training at the first such row.
     c.data.update(seq_len=176, max_answer_tokens=80, image_size=128)
     # b2 0.95, not AdamW's 0.999: with a 1000-step memory the second moments of the towers and mergers still hold the

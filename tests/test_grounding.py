@@ -12,6 +12,7 @@ the control run of `test_the_control_without_image_features_fails` shows that th
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -36,8 +37,8 @@ STEPS, LR = 240, 3e-3
 MIN_GAP, MIN_INSIDE = 0.1, 0.5
 
 
-def frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """n frames uint8 [n, SIZE, SIZE, 3] and their squares (x0, y0, side) [n, 3]."""
+def frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """n frames uint8 [n, SIZE, SIZE, 3], their squares (x0, y0, side) [n, 3] and questions."""
     rng = np.random.default_rng(seed)
     rgb = np.full((n, SIZE, SIZE, 3), 128, np.uint8)
     boxes = []
@@ -46,13 +47,16 @@ def frames(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
         x0, y0 = (int(c) for c in rng.integers(0, SIZE - s, 2))
         rgb[i, y0 : y0 + s, x0 : x0 + s] = (220, 30, 30)
         boxes.append((x0, y0, s))
-    return rgb, np.asarray(boxes)
+    return rgb, np.asarray(boxes), [QUESTION] * n
 
 
 def answer(box: np.ndarray) -> str:
     x0, y0, s = box
     u, v = points.to_uv(np.float64(x0 + s / 2), np.float64(y0 + s / 2), SIZE, SIZE)
     return points.format_points([(int(u), int(v))])
+
+
+Scenes = Callable[[int, int], tuple[np.ndarray, np.ndarray, list[str]]]
 
 
 @dataclasses.dataclass
@@ -68,12 +72,13 @@ class Task:
     answer_length: int
 
 
-def make_task(seed: int) -> Task:
-    base = model_config_from(mini_config("rgb_only"))
+def make_task(seed: int, scenes: Scenes = frames, get_config: Callable = mini_config) -> Task:
+    """The task's processed examples: `scenes(n, seed)` -> (frames, boxes, questions); the model of `get_config`."""
+    base = model_config_from(get_config("rgb_only"))
     base = base.replace(vision={"depth": 1, "deepstack_visual_indexes": (0,), "num_position_embeddings": 36})
     processor = processor_lib.Processor(base, processor_lib.ProcessorConfig(image_size=(SIZE, SIZE), max_length=SEQ))
-    rgb, boxes = frames(TRAIN + HELDOUT, seed)
-    examples = [processor(im, None, QUESTION, answer(b)) for im, b in zip(rgb, boxes, strict=True)]
+    rgb, boxes, questions = scenes(TRAIN + HELDOUT, seed)
+    examples = [processor(im, None, q, answer(b)) for im, b, q in zip(rgb, boxes, questions, strict=True)]
     used = sorted({processor.pad_id} | {int(t) for e in examples for t in e["input_ids"]})
     compact = {t: i for i, t in enumerate(used)}
     lookup = np.vectorize(compact.__getitem__, otypes=[np.int32])
@@ -118,10 +123,18 @@ def zero_image_features(params: dict) -> dict:
     return out
 
 
-def train_and_score(seed: int, image_features: bool = True, steps: int = STEPS) -> dict[str, float]:
-    """Train on the task from a random init (seed), then score on held-out frames: image-dependence gap and the
-    fraction of greedy answers inside the square. `image_features=False` zeroes and freezes the mergers' outputs."""
-    task = make_task(seed)
+def train_and_score(
+    seed: int,
+    image_features: bool = True,
+    steps: int = STEPS,
+    task: Task | None = None,
+    lr: float = LR,
+    batch: int = BATCH,
+) -> dict[str, float]:
+    """Train on the task (default `make_task(seed)`) from a random init (seed), then score on held-out frames:
+    image-dependence gap and the fraction of greedy answers inside the square. `image_features=False` zeroes and
+    freezes the mergers' outputs. (experiments/grounding_lab/ trains other tasks through `task`, `lr`, `batch`.)"""
+    task = make_task(seed) if task is None else task
     cfg = task.model_config
     model = build_model(cfg)
     rules = [(".*", {"lr_mult": 1.0, "name": "all"})]
@@ -131,7 +144,7 @@ def train_and_score(seed: int, image_features: bool = True, steps: int = STEPS) 
             ("(?!visual/(merger|deepstack_mergers)/fc2/).*", {"name": "all"}),
         ]
     settings = dict(
-        lr=LR, warmup_frac=0.05, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0
+        lr=lr, warmup_frac=0.05, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0
     )
     mesh = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
     layout = train_state.state_layout(model.init, mesh, settings, rules, steps, seed)
@@ -140,10 +153,10 @@ def train_and_score(seed: int, image_features: bool = True, steps: int = STEPS) 
         params = jax.device_put(zero_image_features(params), layout.param_shardings)
     state = train_state.fresh_state(layout, params)
     rng = np.random.default_rng(seed)
-    first = batch_lib.stack([collate(task, task.train[:BATCH])])
+    first = batch_lib.stack([collate(task, task.train[:batch])])
     step = st.make_train_step(model, layout, sharding.batch_shardings(first, mesh, stacked=True), logits_chunk=16)
     for _ in range(steps):
-        idx = rng.choice(TRAIN, BATCH, replace=False)
+        idx = rng.choice(TRAIN, batch, replace=False)
         state, metrics = step(state, batch_lib.stack([collate(task, [task.train[i] for i in idx])]))
     params = state.params
 

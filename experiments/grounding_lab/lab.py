@@ -1,0 +1,83 @@
+"""The grounding lab: tests/test_grounding.py's training and scoring on variants of its coloured-squares task, about a
+minute of CPU per run, to find what a from-scratch SpatialPoint can learn to read quickly and what it cannot.
+
+    python experiments/grounding_lab/lab.py --seeds 1 2 3                        # the test's task: one red square
+    python experiments/grounding_lab/lab.py --model demo --colours 3 --named     # three squares, the question names one
+    python experiments/grounding_lab/lab.py --model demo --colours 3             # three squares, always the red one
+
+Prints one JSON line per seed: the held-out image-dependence gap (answer CE with another frame's image minus with its
+own, nats/token), the fraction of greedy answers inside the target square, the last training loss. README.md beside
+this file has the measured table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+import test_grounding as task_lib  # noqa: E402  (the test is the one source of the task and its training loop)
+
+from sp_jax.configs import demo as demo_config  # noqa: E402
+from sp_jax.configs import mini as mini_config  # noqa: E402
+
+COLOURS = {"red": (220, 30, 30), "green": (30, 200, 30), "blue": (30, 30, 220)}
+
+
+def scenes(colours: int, named: bool, single: float) -> task_lib.Scenes:
+    """Frames with `colours` non-overlapping squares (red, green, blue). The target is red unless `named` (then a
+    random one, named in the question); a fraction `single` of the frames shows the target alone."""
+
+    def make(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        rng = np.random.default_rng(seed)
+        images = np.full((n, task_lib.SIZE, task_lib.SIZE, 3), 128, np.uint8)
+        boxes, questions = [], []
+        for i in range(n):
+            target = int(rng.integers(colours)) if named else 0
+            alone = rng.random() < single
+            placed: dict[int, tuple[int, int, int]] = {}
+            for k in [target] if alone else range(colours):
+                for _ in range(100):  # rejection sampling of a free spot
+                    s = int(rng.integers(*task_lib.SQUARE))
+                    x0, y0 = (int(c) for c in rng.integers(0, task_lib.SIZE - s, 2))
+                    if all(x0 + s <= a or a + t <= x0 or y0 + s <= b or b + t <= y0 for a, b, t in placed.values()):
+                        break
+                placed[k] = (x0, y0, s)
+                images[i, y0 : y0 + s, x0 : x0 + s] = list(COLOURS.values())[k]
+            boxes.append(placed[target])
+            questions.append(f"Point to the {list(COLOURS)[target]} square.")
+        return images, np.asarray(boxes), questions
+
+    return make
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, nargs="+", default=[1])
+    p.add_argument("--model", choices=["mini", "demo"], default="mini", help="the test's mini model or the demo's size")
+    p.add_argument("--colours", type=int, default=1, choices=[1, 2, 3])
+    p.add_argument("--named", action="store_true", help="the target's colour varies and the question names it")
+    p.add_argument("--single", type=float, default=0.0, help="fraction of frames that show the target alone")
+    p.add_argument("--square", type=int, nargs=2, default=list(task_lib.SQUARE), help="side range, pixels")
+    p.add_argument("--steps", type=int, default=task_lib.STEPS)
+    p.add_argument("--lr", type=float, default=task_lib.LR)
+    p.add_argument("--batch", type=int, default=task_lib.BATCH)
+    args = p.parse_args()
+    task_lib.SQUARE = tuple(args.square)
+    get_config = (demo_config if args.model == "demo" else mini_config).get_config
+    for seed in args.seeds:
+        start = time.time()
+        task = task_lib.make_task(seed, scenes(args.colours, args.named, args.single), get_config)
+        result = task_lib.train_and_score(seed, steps=args.steps, task=task, lr=args.lr, batch=args.batch)
+        print(
+            json.dumps({"seed": seed, **{k: round(v, 4) for k, v in result.items()}, "s": round(time.time() - start)})
+        )
+
+
+if __name__ == "__main__":
+    main()
