@@ -1,8 +1,7 @@
-"""The CPU main job: a small SpatialPoint whose two stages (40 + 1500 steps of 8 samples) and evaluation on 300 bench
-queries are sized for about 20 minutes on 2 cores at ~0.5 s per step (not yet measured end to end on a quiet
-machine). The vocabulary stays Qwen's (151936 rows: real token ids are used), but the LM head trains only the 130
-token ids the synthetic data contains, the other rows tied to one (`train.vocab_rows`, exact; docs/architecture.md):
-the full head was about 60% of each step."""
+"""The CPU main job: a small SpatialPoint whose two stages (40 + 600 steps of 32 samples) and evaluation on 300 bench
+queries are sized for about 20 minutes on 2 cores (README: the measured run). The vocabulary stays Qwen's (151936
+rows: real token ids are used), but the LM head trains only the 130 token ids the synthetic data contains, the other
+rows tied to one (`train.vocab_rows`, exact; docs/architecture.md): the full head was about 60% of each step."""
 
 from __future__ import annotations
 
@@ -20,17 +19,19 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.model.runtime.scan_layers = False
     # Synthetic answers reach 66 supervised tokens (4 points + <|im_end|>); 48 stopped training at the first such row.
     c.data.update(seq_len=176, max_answer_tokens=80, image_size=128)
-    # b2 0.95, not AdamW's 0.999: with a 1000-step memory the second moments of the towers and mergers still hold the
-    # first 100 steps' gradients (10-50x larger) at step 300, so their updates stay 5-10x below those of b2 0.95.
-    c.optim.update(lr=2e-3, warmup_frac=0.05, clip_norm=1.0, weight_decay=0.0, b2=0.95)
+    # Batch 32 at the grounding test's AdamW (lr 3e-3, b2 0.999), not 8: every synthetic query names its object by
+    # colour, size and shape, and experiments/grounding_lab/ measured that binding a named object is learnt with 48
+    # samples per step (gap 0.08-0.15 at 240 steps) but not with 16 (0.005-0.016, also at 720 steps). On the demo data
+    # batch 8 kept the gap within +-3e-5 of 0 for 700 steps; batch 32 gave +4e-5 -> +8e-5 over steps 100-400.
+    c.optim.update(lr=3e-3, warmup_frac=0.05, clip_norm=1.0, weight_decay=0.0, b2=0.999)
     # Stage 1 moves the loss little while the LM is a frozen random init, so the time budget goes to stage 2. Its 10x
     # lr is the paper's multiplier on a fine-tuning lr (~1e-5); on this from-scratch 2e-3 it blew the depth tower's
     # features up from rms 0.7 to 88, so the demo's stage 1 trains the tower at the base lr.
     c.stage1.groups = (("depth_visual/.*", {"lr_mult": 1.0, "name": "depth_tower"}), ("(?!depth_visual/).*", None))
-    # Step counts, not epochs: the budget is wall time (about 0.5 s per step of 8 on 2 cores) whatever --scenes is.
+    # Step counts, not epochs: the budget is wall time whatever --scenes is.
     c.stage1.update(num_steps=40)
-    c.stage2.update(num_steps=1500)
+    c.stage2.update(num_steps=600)
     # eval_every: the demo's held-out learning curves (answer CE own / other image, token accuracy, feature rms).
-    c.train.update(batch_size=8, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=100)
+    c.train.update(batch_size=32, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=100)
     c.train.vocab_rows = True
     return common.apply_variants(c, arg)
