@@ -8,7 +8,8 @@ the row's number of real prompt tokens. DeepStack and the vision towers run only
 Sampling follows HF's processor order: temperature, then top-k, then top-p (nucleus; a token is kept while the
 probability mass ranked strictly above it is < p, so the top token always survives), then a categorical draw. Ties at
 a threshold are all kept (HF breaks them by index). A row stops after emitting one of `eos_ids`; its later slots hold
-`pad_id`, and the loop exits early once every row has stopped.
+`pad_id`, and the loop exits early once every row has stopped. With `log_probs=True` the loop also returns each chosen
+token's log-probability under the model's unfiltered distribution (HF's `output_logits`, reduced to the chosen token).
 """
 
 from __future__ import annotations
@@ -91,7 +92,8 @@ def decode_loop(
     eos_ids: Sequence[int],
     pad_id: int,
     sampling: SamplingConfig,
-) -> tuple[Array, Array]:
+    log_probs: bool = False,
+) -> tuple[Array, ...]:
     """The decode `while_loop` after a prefill.
 
     Args:
@@ -101,38 +103,50 @@ def decode_loop(
       cache: the KV cache after the prefill, with room for `max_new_tokens - 1` more tokens.
       next_positions: [B] position of the first new token (`len_b + delta_b`).
       rng: PRNG key (unused when greedy).
+      log_probs: also return the chosen tokens' log-probabilities.
 
     Returns:
       (tokens [B, max_new_tokens] int32, padded with `pad_id` after a row's eos and after the last step;
        length [] int32, the number of new-token columns filled, <= max_new_tokens; the loop ran `length - 1`
-       steps).
+       steps), and with `log_probs` a third array [B, max_new_tokens] float32: `log_softmax(logits)` of each
+       chosen token before temperature and filtering, 0 where `tokens` holds padding.
     """
     b = first_logits.shape[0]
     eos = jnp.asarray(list(eos_ids), jnp.int32)
 
-    def choose(logits: Array, done: Array, key: Array) -> tuple[Array, Array]:
+    def choose(logits: Array, done: Array, key: Array) -> tuple[Array, Array, Array | None]:
         tok = next_token(logits, sampling, key)
         tok = jnp.where(done, jnp.int32(pad_id), tok)
-        return tok, done | jnp.isin(tok, eos)
+        logp = None
+        if log_probs:  # traced only when asked for: the default loop is unchanged
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits.astype(jnp.float32)), tok[:, None], axis=-1)[:, 0]
+            logp = jnp.where(done, 0.0, logp)
+        return tok, done | jnp.isin(tok, eos), logp
+
+    def record(scores: Array | None, logp: Array | None, n: Array) -> Array | None:
+        return None if scores is None else jax.lax.dynamic_update_slice_in_dim(scores, logp[:, None], n, axis=1)
 
     rng, key = jax.random.split(rng)
-    tok, done = choose(first_logits, jnp.zeros((b,), bool), key)
+    tok, done, logp = choose(first_logits, jnp.zeros((b,), bool), key)
     tokens = jnp.full((b, max_new_tokens), pad_id, jnp.int32).at[:, 0].set(tok)
+    scores = record(jnp.zeros((b, max_new_tokens), jnp.float32) if log_probs else None, logp, 0)
 
     def cond(state: tuple[Any, ...]) -> Array:
-        n, _, _, done, _, _ = state
+        n, _, _, _, done, _, _ = state
         return (n < max_new_tokens) & ~jnp.all(done)
 
     def body(state: tuple[Any, ...]) -> tuple[Any, ...]:
-        n, tokens, tok, done, cache, rng = state
+        n, tokens, scores, tok, done, cache, rng = state
         logits, cache = step(tok, next_positions + n - 1, cache)
         rng, key = jax.random.split(rng)
-        tok, done = choose(logits, done, key)
+        tok, done, logp = choose(logits, done, key)
         tokens = jax.lax.dynamic_update_slice_in_dim(tokens, tok[:, None], n, axis=1)
-        return n + 1, tokens, tok, done, cache, rng
+        scores = record(scores, logp, n)
+        return n + 1, tokens, scores, tok, done, cache, rng
 
-    n, tokens, *_ = jax.lax.while_loop(cond, body, (jnp.int32(1), tokens, tok, done, cache, rng))
-    return tokens, n
+    init = (jnp.int32(1), tokens, scores, tok, done, cache, rng)
+    n, tokens, scores, *_ = jax.lax.while_loop(cond, body, init)
+    return (tokens, n, scores) if log_probs else (tokens, n)
 
 
 def generate(
@@ -147,7 +161,8 @@ def generate(
     pad_id: int,
     sampling: SamplingConfig = SamplingConfig(),
     mesh: jax.sharding.Mesh | None = None,
-) -> tuple[Array, Array]:
+    log_probs: bool = False,
+) -> tuple[Array, ...]:
     """Prefill a left-padded prompt batch and decode up to `max_new_tokens`; jit with the keyword args static
     (`generate_jit`). With `mesh`, traced under it and the logical-axis rules (the models' activation constraints
     act).
@@ -160,10 +175,11 @@ def generate(
       rng: PRNG key for sampling.
 
     Returns:
-      (new tokens [B, max_new_tokens] int32, number of columns filled []), as `decode_loop`.
+      (new tokens [B, max_new_tokens] int32, number of columns filled []), and with `log_probs` the chosen tokens'
+      log-probabilities [B, max_new_tokens] float32, as `decode_loop`.
     """
     with sharding.logical_rules(mesh):
-        return _generate(params, batch, rope_deltas, rng, config, max_new_tokens, eos_ids, pad_id, sampling)
+        return _generate(params, batch, rope_deltas, rng, config, max_new_tokens, eos_ids, pad_id, sampling, log_probs)
 
 
 def _generate(
@@ -176,7 +192,8 @@ def _generate(
     eos_ids: tuple[int, ...],
     pad_id: int,
     sampling: SamplingConfig,
-) -> tuple[Array, Array]:
+    log_probs: bool,
+) -> tuple[Array, ...]:
     model = SpatialPointModel(config)
     b, t = batch.input_ids.shape
     # The last new token is never fed back, so the cache needs T + max_new_tokens - 1 slots.
@@ -198,7 +215,10 @@ def _generate(
         eos_ids=eos_ids,
         pad_id=pad_id,
         sampling=sampling,
+        log_probs=log_probs,
     )
 
 
-generate_jit = jax.jit(generate, static_argnames=("config", "max_new_tokens", "eos_ids", "pad_id", "sampling", "mesh"))
+generate_jit = jax.jit(
+    generate, static_argnames=("config", "max_new_tokens", "eos_ids", "pad_id", "sampling", "mesh", "log_probs")
+)

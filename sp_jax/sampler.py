@@ -194,16 +194,18 @@ class Sampler:
         rng: jax.Array | None = None,
         eos_ids: Sequence[int] | None = None,
         pad_id: int | None = None,
-    ) -> np.ndarray:
+        log_probs: bool = False,
+    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """New token ids [B, n] (n <= max_new_tokens: as long as the longest row) for a left-padded prompt batch;
-        rows that stopped early are padded with `pad_id`. `batch.rope_deltas` continue the M-RoPE positions."""
+        rows that stopped early are padded with `pad_id`. `batch.rope_deltas` continue the M-RoPE positions. With
+        `log_probs`, (ids, their log-probabilities [B, n] float32: `sp_jax.generate.decode_loop`)."""
         if max_new_tokens < 1:
             raise ValueError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
         if batch.rope_deltas is None:
             raise ValueError("batch.rope_deltas: needed to continue the M-RoPE positions (collate sets them)")
         if (np.asarray(batch.attention_mask)[:, -1] == 0).any():
             raise ValueError("generate expects left padding: the last column of attention_mask must be 1 in every row")
-        tokens, length = gen.generate_jit(
+        out = gen.generate_jit(
             self.params,
             self._put(batch.without_training_fields().replace(rope_deltas=None)),
             jnp.asarray(batch.rope_deltas, jnp.int32),
@@ -214,8 +216,11 @@ class Sampler:
             pad_id=int(self.pad_id if pad_id is None else pad_id),
             sampling=sampling,
             mesh=self.mesh,
+            log_probs=log_probs,
         )
-        return np.asarray(tokens)[:, : int(length)]
+        n = int(out[1])
+        tokens = np.asarray(out[0])[:, :n]
+        return (tokens, np.asarray(out[2])[:, :n]) if log_probs else tokens
 
     # --- requests -> answers ---------------------------------------------------------------------------------------
 

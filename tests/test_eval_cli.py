@@ -1,4 +1,5 @@
-"""`sp-jax eval score` end to end, and `eval run`'s plumbing with a test-double generate_fn (no model)."""
+"""`sp-jax eval score` end to end, `eval run`'s plumbing with a test-double generate_fn (no model), and batched
+left-padded decoding against each prompt alone (log-probabilities of the generated tokens)."""
 
 import json
 
@@ -12,7 +13,7 @@ from sp_jax.eval import bench, report
 from sp_jax.eval import run as run_lib
 from sp_jax.generate import SamplingConfig
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
-from sp_jax.sampler import Sampler
+from sp_jax.sampler import Request, Sampler
 
 
 @pytest.fixture
@@ -122,18 +123,44 @@ def test_draw_query_marks_points(bench_file, tmp_path):
     assert image.shape[1] == 384 and image.shape[0] > 288  # 60 px * 4.8 + the instruction
 
 
-def test_batched_left_padded_generation_equals_one_query_at_a_time(bench_file):
-    """Greedy answers of a tiny random Qwen3-VL: the bench's 4 queries in one left-padded batch (prompts of two
-    lengths) equal 4 one-query calls. Padding that leaked into attention, positions or the decode would differ.
-    (RGB-only: the bench gives no model depth; the depth segment is batched by the same collate.)"""
+def test_batched_left_padded_decode_log_probs_equal_each_prompt_alone():
+    """Each row of a left-padded batch decodes as its prompt alone: the log-probability of every generated token
+    (greedy, 6 steps, no eos) equals a teacher-forced forward pass without cache or left padding over that row's prompt
+    + the generated tokens, whose positions are written here from the spec (docs/qwen3vl.md: the n-th new token sits
+    at max(prompt positions) + 1 + n on all three axes). Decode positions off by the row's padding move these by
+    0.05 nats or more (docs/testing.md); floating-point noise is < 1e-6. A tiny random Qwen3-VL (Qwen vocabulary), 64x64 images (4 merged tokens: rope delta -2)."""
     config = real_token_config()
-    sampler = Sampler(config, random_params(config), Processor(config, ProcessorConfig((32, 32))))
-    fn = run_lib.sampler_generate_fn(sampler, SamplingConfig(do_sample=False), 8)
-    queries = bench.load_bench(bench_file)
-    assert len({len(q.question) for q in queries}) == 2
-    batched = fn(queries)
-    assert batched == [fn([q])[0] for q in queries]
-    assert batched[0] != batched[2], batched  # the answers depend on the prompt
+    sampler = Sampler(config, random_params(config), Processor(config, ProcessorConfig((64, 64))))
+    rng = np.random.default_rng(0)
+    instructions = ("q", "Point to the cup.", "right of the cup, a little further than the box")
+    requests = [Request(rng.integers(0, 256, (48 + 16 * i, 64, 3), dtype=np.uint8), None, q)
+                for i, q in enumerate(instructions)]  # fmt: skip
+    batch = sampler.batch(requests)  # left padded to a compile bucket
+    b, t = batch.input_ids.shape
+    lengths = batch.attention_mask.sum(-1)
+    assert len(set(lengths.tolist())) == b and (lengths < t).all()  # every row padded, each by a different amount
+    assert (batch.rope_deltas == -2).all()
+    new = 6
+    tokens, log_probs = sampler.generate(batch, new, eos_ids=(-1,), log_probs=True)
+    assert tokens.shape == log_probs.shape == (b, new)
+
+    # The reference: each prompt's real columns, then its generated tokens (right padded: causal attention never
+    # looks right), in one forward pass.
+    width = int(lengths.max()) + new - 1
+    ids, mask, pos = np.zeros((b, width), np.int32), np.zeros((b, width), np.int32), np.zeros((3, b, width), np.int32)
+    for i, n in enumerate(lengths):
+        prompt = batch.positions[:, i, t - n :]
+        ids[i, : n + new - 1] = np.concatenate([batch.input_ids[i, t - n :], tokens[i, :-1]])
+        mask[i, : n + new - 1] = 1
+        pos[:, i, :n] = prompt
+        pos[:, i, n : n + new - 1] = prompt.max() + 1 + np.arange(new - 1)
+    teacher = batch.replace(input_ids=ids, attention_mask=mask, positions=pos, rope_deltas=None)
+    logits = np.asarray(sampler.logits(teacher), np.float64)
+    for i, n in enumerate(lengths):
+        at = logits[i, n - 1 + np.arange(new)]  # [new, V]: the logits that chose each new token
+        want = at[np.arange(new), tokens[i]] - np.log(np.exp(at - at.max(-1, keepdims=True)).sum(-1)) - at.max(-1)
+        np.testing.assert_array_equal(tokens[i], at.argmax(-1))
+        np.testing.assert_allclose(log_probs[i], want, rtol=0, atol=1e-5, err_msg=f"row {i}")
 
 
 @pytest.mark.slow
