@@ -79,21 +79,39 @@ def text_forward_flops(cfg: ModelConfig, tokens_per_sample: int, head_positions:
 
 
 def train_flops_per_step(
-    cfg: ModelConfig, batch_size: int, seq_len: int, supervised_tokens: float, image_patches: Sequence[int]
+    cfg: ModelConfig,
+    batch_size: int,
+    seq_len: int,
+    supervised_tokens: float,
+    image_patches: Sequence[int],
+    segment_lengths: Sequence[int] | None = None,
 ) -> float:
     """Model FLOPs of one optimiser step (forward + backward = 3x forward) on `batch_size` rows of `seq_len`.
 
-    Counts what the step computes: the decoder over all `seq_len` positions of every row (causal attention: seq_len/2
-    keys on average), the LM head at the step's `supervised_tokens` (all samples together; padding chunks are
-    skipped), and every real image (RGB and depth, `image_patches` patches each) through its tower, attending within
-    the image. Frozen stage-1 weights are counted like trainable ones (the usual MFU convention), so stage-1 MFU is an
-    upper bound on work done.
+    Counts what the step computes: the decoder's matmuls over all `seq_len` positions of every row, its causal
+    attention within each sample (`segment_lengths`: the token count of every sample of the step, a packed row's
+    samples each attending only to itself, L²/2 query-key pairs per sample; None: every row one sample of `seq_len`),
+    the LM head at the step's `supervised_tokens` (all samples together; padding chunks are skipped), and every real
+    image (RGB and depth, `image_patches` patches each) through its tower, attending within the image. Frozen stage-1
+    weights are counted like trainable ones (the usual MFU convention), so stage-1 MFU is an upper bound on work done.
     """
-    per_row = text_forward_flops(cfg, seq_len, head_positions=0)
-    lm = per_row["layers"] + per_row["attention"]
+    lm = batch_size * text_forward_flops(cfg, seq_len, head_positions=0)["layers"]
+    lengths = [seq_len] * batch_size if segment_lengths is None else segment_lengths
+    lm += sum(text_forward_flops(cfg, n, head_positions=0)["attention"] for n in lengths)
     head = text_forward_flops(cfg, 0, supervised_tokens)["lm_head"]
     vision = sum(vision_forward_flops(cfg.vision, n) for n in image_patches)
-    return 3.0 * (batch_size * lm + vision + head)
+    return 3.0 * (lm + vision + head)
+
+
+def segment_lengths(batch: Batch) -> list[int]:
+    """Token count of every sample of a host batch: the segments of `attention_mask` (ids > 0) in each row (a packed
+    row holds several; padding, id 0, is none)."""
+    mask = np.asarray(batch.attention_mask)
+    counts: list[int] = []
+    for row in mask.reshape(-1, mask.shape[-1]):
+        per_id = np.bincount(row)[1:]
+        counts += per_id[per_id > 0].tolist()
+    return counts
 
 
 def image_patches(batch: Batch) -> list[int]:

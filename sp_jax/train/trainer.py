@@ -224,7 +224,7 @@ class _StepLog:
         m.update(
             step_time=dt,
             tokens_per_s=host["tokens"] / dt,
-            mfu=self.flops(m["tokens"], host["image_patches"]) / dt / self.peak,
+            mfu=self.flops(m["tokens"], host["image_patches"], host["segment_lengths"]) / dt / self.peak,
             batch_crc32=host["crc32"],
             token_utilisation=host["token_utilisation"],
             patch_utilisation=host["patch_utilisation"],
@@ -327,6 +327,7 @@ def train(
                     "crc32": zlib.crc32(np.ascontiguousarray(batch.input_ids).tobytes()),
                     # every process's share is taken to look like this one's (list repetition)
                     "image_patches": metrics.image_patches(batch) * jax.process_count(),
+                    "segment_lengths": metrics.segment_lengths(batch) * jax.process_count(),
                     **metrics.utilisation(batch),
                 }
                 state, device_metrics = step_fn(state, global_batch)
