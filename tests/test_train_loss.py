@@ -158,3 +158,71 @@ def test_tied_absent_rows_give_the_full_vocabulary_loss(inputs):
     )
     for g, r in zip(grads, ref, strict=True):
         np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("untied", [False, True])
+def test_vocab_blocked_head_gives_the_same_loss_and_gradients(inputs, untied):
+    """`vocab_blocked` (the head's vocabulary axis split into blocks, a batch axis of its matmuls) keeps every logit
+    in its column: the loss, the correct count and the gradients of the rows and of the table (tied [V, H], vocabulary
+    axis 0, or an untied kernel [H, V], axis 1) equal the full-logits reference; several chunks accumulate."""
+    hidden, w, mask, targets = inputs
+    table = w.T if untied else w
+    spec = "gch,hv->gcv" if untied else "gch,vh->gcv"
+    axis = 1 if untied else 0
+
+    def fn(head, h):
+        return jnp.einsum(spec, h, head["w"])
+
+    blocked = loss.vocab_blocked(fn, 5, {"w": axis})
+
+    def total(table, h):
+        rows, t, weights, counts = loss.supervised_rows(h, mask, targets, 2, 4)
+        return loss.chunked_cross_entropy(blocked, 4, 0, {"w": table}, rows, t, weights, counts)
+
+    ce, correct = jax.jit(total)(table, hidden)
+    ref_ce, ref_correct = reference(w, hidden, mask, targets)
+    np.testing.assert_allclose(ce, ref_ce, rtol=1e-6)
+    assert float(correct) == float(ref_correct)
+    g_table, g_rows = jax.jit(jax.grad(lambda *a: total(*a)[0], argnums=(0, 1)))(table, hidden)
+    want_w, want_rows = jax.grad(lambda *a: reference(*a, mask, targets)[0], argnums=(0, 1))(w, hidden)
+    np.testing.assert_allclose(g_table, want_w.T if untied else want_w, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(g_rows, want_rows, rtol=1e-5, atol=1e-6)
+
+
+def test_vocab_blocks_divides_the_vocabulary():
+    assert loss.vocab_blocks(151936) == 128  # 128 x 1187 rows
+    assert loss.vocab_blocks(50, max_blocks=8, min_rows=4) == 5
+    assert loss.vocab_blocks(1201) == 1  # a prime (cut) head is not split
+    with pytest.raises(ValueError, match="50 rows does not split into 3 blocks"):
+        loss.vocab_blocked(logits_fn, 3, {"w": 0})({"w": jnp.zeros((V, H))}, jnp.zeros((1, 2, H)))
+
+
+@pytest.mark.parametrize("tied", [True, False])
+def test_the_models_head_split_into_128_blocks_is_exact(tied):
+    """The real head (`build_model`'s logits on the tied embedding [V, H] or the untied kernel [H, V], V = 151936)
+    split as `loss_sums` splits it gives the unsplit loss and gradients (the flax modules accept a block of rows)."""
+    from sp_jax.configs.common import tiny_model  # noqa: PLC0415
+    from sp_jax.models.adapter import build_model  # noqa: PLC0415
+    from sp_jax.models.config import ModelConfig  # noqa: PLC0415
+
+    cfg = ModelConfig().replace(**tiny_model(width=16, text_layers=1), tie_word_embeddings=tied)
+    fns = build_model(cfg)
+    v, h = cfg.text.vocab_size, cfg.text.hidden_size
+    r = np.random.default_rng(1)
+    table = jnp.asarray(r.normal(size=(v, h) if tied else (h, v)) * 0.1, jnp.float32)
+    head = {"language_model": {"embed_tokens": {"embedding": table}}} if tied else {"lm_head": {"kernel": table}}
+    rows = jnp.asarray(r.normal(size=(2, 8, h)), jnp.float32)
+    targets = jnp.asarray(r.integers(0, v, (2, 8)), jnp.int32)
+    weights = jnp.asarray(np.arange(16).reshape(2, 8) < np.array([[7], [3]]), jnp.float32)
+    counts = jnp.asarray([7, 3], jnp.int32)
+    assert loss.vocab_blocks(v) == 128
+
+    def total(logits_fn, head, rows):
+        return loss.chunked_cross_entropy(logits_fn, 4, 0, head, rows, targets, weights, counts)
+
+    split = loss.vocab_blocked(fns.logits, 128, fns.vocab_axes)
+    for fn in (total, jax.grad(lambda f, *a: total(f, *a)[0], argnums=(1, 2))):
+        got = jax.jit(fn, static_argnums=0)(split, head, rows)
+        want = jax.jit(fn, static_argnums=0)(fns.logits, head, rows)
+        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
