@@ -128,7 +128,8 @@ def test_batched_left_padded_decode_log_probs_equal_each_prompt_alone():
     (greedy, 6 steps, no eos) equals a teacher-forced forward pass without cache or left padding over that row's prompt
     + the generated tokens, whose positions are written here from the spec (docs/qwen3vl.md: the n-th new token sits
     at max(prompt positions) + 1 + n on all three axes). Decode positions off by the row's padding move these by
-    0.05 nats or more (docs/testing.md); floating-point noise is < 1e-6. A tiny random Qwen3-VL (Qwen vocabulary), 64x64 images (4 merged tokens: rope delta -2)."""
+    0.05 nats or more (docs/testing.md); floating-point noise is < 1e-6. A tiny random Qwen3-VL (Qwen vocabulary),
+    64x64 images (4 merged tokens: rope delta -2)."""
     config = real_token_config()
     sampler = Sampler(config, random_params(config), Processor(config, ProcessorConfig((64, 64))))
     rng = np.random.default_rng(0)
