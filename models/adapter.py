@@ -66,7 +66,6 @@ class ModelFns:
     check_batch: Callable[[Batch], None] = _no_check  # host-side consistency check of one micro-batch
     vocab: VocabRows | None = None  # `head`/`logits` cover only these rows (None: the whole vocabulary)
     keep_vocab: Callable[[Any], Any] = lambda params: params  # params -> params with the rows outside `vocab` tied
-    vocab_axes: Any = None  # `head`'s tree of each leaf's vocabulary axis (None: the loss never splits the head)
 
 
 def build_model(config: ModelConfig, vocab_ids: np.ndarray | None = None) -> ModelFns:
@@ -77,9 +76,8 @@ def build_model(config: ModelConfig, vocab_ids: np.ndarray | None = None) -> Mod
         init=lambda rng: model_lib.init_params(config, rng),
         hidden=lambda p, b: module.apply({"params": p}, b),
         head=lambda p: model_lib.lm_head_params(config, p),
-        logits=lambda head, h: model_lib.head_logits(config, head, h),
+        logits=lambda head, h: module.apply({"params": head}, h, method="logits"),
         check_batch=lambda b: model_lib.check_batch(b, config),
-        vocab_axes=model_lib.lm_head_vocab_axes(config),
     )
     if vocab_ids is None:
         return fns
@@ -87,9 +85,11 @@ def build_model(config: ModelConfig, vocab_ids: np.ndarray | None = None) -> Mod
     if ids.size == 0 or ids[0] < 0 or ids[-1] >= config.text.vocab_size or ids.size == config.text.vocab_size:
         raise ValueError(f"vocab_ids: expected some token ids in [0, {config.text.vocab_size}), got {ids.size}")
     vocab = VocabRows(ids, config.text.vocab_size)
+    cut = model_lib.SpatialPointModel(config.replace(text={"vocab_size": int(ids.size) + 1}))
     return dataclasses.replace(
         fns,
         head=lambda p: model_lib.lm_head_rows(config, model_lib.lm_head_params(config, p), vocab.columns),
+        logits=lambda head, h: cut.apply({"params": head}, h, method="logits"),
         vocab=vocab,
         keep_vocab=lambda p: model_lib.tie_vocab_rows(config, p, ids, vocab.shared),
     )

@@ -183,26 +183,6 @@ def _head_table(config: ModelConfig) -> tuple[tuple[str, ...], int]:
     return ("lm_head", "kernel"), 1
 
 
-def head_logits(config: ModelConfig, head: dict[str, Any], hidden: Array) -> Array:
-    """`SpatialPointModel(config).logits` on the head subtree `head` (`lm_head_params`, or a cut of its vocabulary
-    table to any number of rows, e.g. `lm_head_rows` or a block of it): hidden [..., D] → logits [..., rows]."""
-    path, axis = _head_table(config)
-    table = head
-    for key in path:
-        table = table[key]
-    sized = SpatialPointModel(config.replace(text={"vocab_size": int(table.shape[axis])}))
-    return sized.apply({"params": head}, hidden, method="logits")
-
-
-def lm_head_vocab_axes(config: ModelConfig) -> dict[str, Any]:
-    """`lm_head_params`' tree with each leaf replaced by its vocabulary axis (`train.loss.vocab_blocked` splits it)."""
-    path, axis = _head_table(config)
-    tree: Any = axis
-    for key in reversed(path):
-        tree = {key: tree}
-    return tree
-
-
 def lm_head_rows(config: ModelConfig, head: dict[str, Any], ids: np.ndarray) -> dict[str, Any]:
     """`lm_head_params`' subtree cut to the vocabulary rows `ids` [N]: the head of `config` with `vocab_size` N
     (`SpatialPointModel(config.replace(text={"vocab_size": N})).logits` reads it)."""

@@ -10,11 +10,7 @@ With V = 151936 the LM head dominates a small model's step, and answers are shor
    gradient w.r.t. the hidden rows and the head weights is computed right there from `softmax - onehot`, so
    `[rows, V]` logits never exist for more than one chunk and the backward pass only scales the stored gradients
    (the "fused linear cross-entropy" of Liger / vocab tiling in MaxText).
-3. `vocab_blocked` splits the head's vocabulary axis into blocks that become a batch axis of the head's matmuls: the
-   row gradient `[C, V] @ [V, H]` (a V-long reduction into a small `[C, H]` output, ~2 GFLOP/s as one XLA:CPU dot)
-   becomes `blocks` partial products summed, the forward and the head gradient batched matmuls over the blocks. The
-   logits and both gradients are those of the unsplit head (the sums over V only regroup).
-4. With a head cut to the rows a data set uses (`models.adapter.VocabRows`), the last column of the logits is the one
+3. With a head cut to the rows a data set uses (`models.adapter.VocabRows`), the last column of the logits is the one
    logit of `absent` vocabulary rows tied to one shared row: it enters the log-sum-exp and the softmax `absent` times
    (as `logit + log(absent)`), the argmax of "correct" once.
 
@@ -60,39 +56,6 @@ def supervised_rows(
     return rows, tgt, w, counts.astype(jnp.int32)
 
 
-def vocab_blocks(vocab: int, max_blocks: int = 128, min_rows: int = 512) -> int:
-    """The number of vocabulary blocks `loss_sums` splits a `vocab`-row head into: the largest divisor of `vocab`
-    that is at most `max_blocks` and leaves at least `min_rows` rows per block (1: not split, e.g. a small cut head;
-    Qwen's V = 151936 = 128 x 1187 gives 128)."""
-    return max((d for d in range(1, max_blocks + 1) if vocab % d == 0 and vocab // d >= min_rows), default=1)
-
-
-def vocab_blocked(logits_fn: LogitsFn, blocks: int, vocab_axes: Any) -> LogitsFn:
-    """`logits_fn` with the head's vocabulary axis split into `blocks` blocks, vmapped over them: the same logits
-    [G, C, V] (column `k · V/blocks + j` is row j of block k, i.e. row `k · V/blocks + j`), computed by batched
-    matmuls whose transposes are batched too, so the row gradient reduces over V/blocks rows per block and sums
-    `blocks` partial products.
-
-    `vocab_axes`: the head's tree with each leaf's vocabulary axis (`ModelFns.vocab_axes`); V must divide by
-    `blocks`. The hidden rows are broadcast over the blocks (their cotangent is summed back over them).
-    """
-    if blocks == 1:
-        return logits_fn
-
-    def split(x: jax.Array, axis: int) -> jax.Array:  # [..., V, ...] -> [..., blocks, V / blocks, ...]
-        if x.shape[axis] % blocks:
-            raise ValueError(f"a vocabulary of {x.shape[axis]} rows does not split into {blocks} blocks")
-        return x.reshape(x.shape[:axis] + (blocks, x.shape[axis] // blocks) + x.shape[axis + 1 :])
-
-    def blocked(head: Any, hidden: jax.Array) -> jax.Array:
-        parts = jax.tree.map(split, head, vocab_axes)
-        hidden = jnp.broadcast_to(hidden, (blocks, *hidden.shape))
-        logits = jax.vmap(logits_fn, in_axes=(vocab_axes, 0), out_axes=-2)(parts, hidden)  # [..., blocks, V/blocks]
-        return logits.reshape(*logits.shape[:-2], -1)
-
-    return blocked
-
-
 def _chunk_loop(
     logits_fn: LogitsFn,
     chunk: int,
@@ -111,9 +74,13 @@ def _chunk_loop(
     if n % chunk:
         raise ValueError(f"{n} rows per shard group are not a multiple of the chunk {chunk}")
     num_chunks = (jnp.max(counts, initial=0) + chunk - 1) // chunk  # data-dependent; padding-only chunks are skipped
+    zero = jnp.zeros((), jnp.float32)
+    d_head = jax.tree.map(jnp.zeros_like, head) if grad_head else None
+    d_rows = jnp.zeros_like(rows) if grad_rows else None
 
-    def terms(start):
-        """Cross-entropy sum, correct sum and (if asked) the head and row-chunk gradients of rows start..start+C."""
+    def body(i, carry):
+        ce_sum, correct_sum, d_head, d_rows = carry
+        start = i * chunk
         h_c = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1)  # [G, C, H]
         t_c = jax.lax.dynamic_slice_in_dim(targets, start, chunk, axis=1)  # [G, C]
         w_c = jax.lax.dynamic_slice_in_dim(weights, start, chunk, axis=1)  # [G, C]
@@ -133,35 +100,21 @@ def _chunk_loop(
         exp = jnp.exp(logits32 - top)
         total = jnp.sum(exp, axis=-1, keepdims=True)
         target_logit = jnp.take_along_axis(logits32, t_c[..., None], axis=-1)[..., 0]
-        ce = jnp.sum((top[..., 0] + jnp.log(total[..., 0]) - target_logit) * w_c)
-        correct = jnp.sum((target_logit >= best) * w_c)
-        if not (grad_head or grad_rows):
-            return ce, correct, None, None
-        # d CE / d logits = softmax - onehot(target), per row times its weight.
-        d_logits = exp * (w_c[..., None] / total)
-        g, c = jnp.meshgrid(jnp.arange(t_c.shape[0]), jnp.arange(chunk), indexing="ij")
-        d_logits = d_logits.at[g, c, t_c].add(-w_c)
-        g_head, g_rows = vjp(d_logits.astype(logits.dtype))
-        return ce, correct, g_head if grad_head else None, g_rows.astype(rows.dtype) if grad_rows else None
+        ce_sum = ce_sum + jnp.sum((top[..., 0] + jnp.log(total[..., 0]) - target_logit) * w_c)
+        correct_sum = correct_sum + jnp.sum((target_logit >= best) * w_c)
+        if grad_head or grad_rows:
+            # d CE / d logits = softmax - onehot(target), per row times its weight.
+            d_logits = exp * (w_c[..., None] / total)
+            g, c = jnp.meshgrid(jnp.arange(t_c.shape[0]), jnp.arange(chunk), indexing="ij")
+            d_logits = d_logits.at[g, c, t_c].add(-w_c)
+            g_head, g_rows = vjp(d_logits.astype(logits.dtype))
+            if grad_head:
+                d_head = jax.tree.map(jnp.add, d_head, g_head)
+            if grad_rows:
+                d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), start, axis=1)
+        return ce_sum, correct_sum, d_head, d_rows
 
-    # Chunk 0 is always computed (all-zero weights give exactly zero terms) and starts the sums: the head gradient
-    # (V x H, the size of the embedding) needs no zero-filled buffer and one accumulation pass fewer.
-    ce_sum, correct_sum, d_head, g_rows = terms(0)
-    d_rows = None
-    if grad_rows:
-        d_rows = jax.lax.dynamic_update_slice_in_dim(jnp.zeros_like(rows), g_rows, 0, axis=1)
-
-    def body(i, carry):
-        ce_sum, correct_sum, d_head, d_rows = carry
-        start = i * chunk
-        ce, correct, g_head, g_rows = terms(start)
-        if grad_head:
-            d_head = jax.tree.map(jnp.add, d_head, g_head)
-        if grad_rows:
-            d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows, start, axis=1)
-        return ce_sum + ce, correct_sum + correct, d_head, d_rows
-
-    return jax.lax.fori_loop(1, num_chunks, body, (ce_sum, correct_sum, d_head, d_rows))
+    return jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
@@ -235,10 +188,5 @@ def loss_sums(fns: ModelFns, params: Any, batch: Batch, groups: int, chunk: int)
     if fns.vocab is not None:
         targets, absent = fns.vocab.index(targets), fns.vocab.absent
     rows, targets, weights, counts = supervised_rows(hidden, batch.loss_mask, targets, groups, chunk)
-    head = fns.head(params)
-    logits_fn = fns.logits
-    if fns.vocab_axes is not None:
-        vocab = jax.tree.leaves(jax.tree.map(lambda x, axis: x.shape[axis], head, fns.vocab_axes))[0]
-        logits_fn = vocab_blocked(logits_fn, vocab_blocks(vocab), fns.vocab_axes)
-    ce, correct = chunked_cross_entropy(logits_fn, chunk, absent, head, rows, targets, weights, counts)
+    ce, correct = chunked_cross_entropy(fns.logits, chunk, absent, fns.head(params), rows, targets, weights, counts)
     return ce, {"tokens": jnp.sum(weights), "correct": correct}
