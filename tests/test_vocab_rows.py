@@ -42,14 +42,14 @@ def test_rows_outside_stay_tied_and_the_loss_is_the_full_vocabulary_loss(data_pa
     vocab = pipeline.data_vocabulary(c.data, model_cfg)
     table = np.asarray(result.state.params["language_model"]["embed_tokens"]["embedding"])
     outside = np.setdiff1d(np.arange(table.shape[0]), vocab)
-    initial = build_model(model_cfg, vocab).keep_vocab(sharding.unbox(build_model(model_cfg).init(jax.random.key(3))))
+    full, cut = build_model(model_cfg), build_model(model_cfg, vocab)
+    initial = jax.jit(lambda rng: cut.keep_vocab(sharding.unbox(full.init(rng))))(jax.random.key(3))
     shared = initial["language_model"]["embed_tokens"]["embedding"][outside[0]]
     assert np.all(table[outside] == table[outside[0]])  # still tied
     assert np.any(table[outside[0]] != shared)  # and the shared row trained
 
     # Step 1's reported loss = the uncut head's cross-entropy on the tied random init and the first batch.
-    full = build_model(model_cfg)
     it, _ = pipeline.make_iterator(c.data, model_cfg, batch_size=8)
     first = next(it)
-    ce, aux = loss.loss_sums(full, initial, first, 1, c.train.logits_chunk)
+    ce, aux = jax.jit(lambda p, b: loss.loss_sums(full, p, b, 1, c.train.logits_chunk))(initial, first)
     np.testing.assert_allclose(result.history[0]["loss"], float(ce / aux["tokens"]), rtol=1e-5)
