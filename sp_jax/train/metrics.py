@@ -128,14 +128,6 @@ def image_patches(batch: Batch) -> list[int]:
     return counts
 
 
-def sample_count(batch: Batch) -> int:
-    """Samples in a host batch: segment starts of `attention_mask` (a packed row holds several)."""
-    mask = np.asarray(batch.attention_mask)
-    rows = mask.reshape(-1, mask.shape[-1])
-    starts = (rows != 0) & (rows != np.pad(rows, ((0, 0), (1, 0)))[:, :-1])
-    return int(starts.sum())
-
-
 def utilisation(batch: Batch) -> dict[str, float]:
     """Slot utilisation of a host batch: real tokens / token slots, real patches / patch slots (RGB and depth
     towers together; 0 without images)."""

@@ -94,7 +94,7 @@ def pipeline_data(config: ml_collections.ConfigDict, model_cfg: ModelConfig, mic
     )
     probe_batches = [next(probe) for _ in range(PROBE_BATCHES)]
     rows = sum(b.input_ids.shape[0] for b in probe_batches)
-    samples = sum(metrics.sample_count(b) for b in probe_batches)
+    samples = sum(len(metrics.segment_lengths(b)) for b in probe_batches)
     return Data(iterator=it, num_records=n, samples_per_row=samples / rows, vocab=vocab)
 
 
