@@ -281,18 +281,26 @@ class SpatialPointModel(nn.Module):
             return self.language_model.attend(hidden)
         return self.lm_head(hidden)
 
+    def next_logits(self, hidden: Array) -> Array:
+        """The LM head at one position per row (generation): [B, D] → [B, V], the same as `logits`; tied, as
+        `language_model.attend_rows` (the table as the matmul's left operand)."""
+        if self.config.tie_word_embeddings:
+            return self.language_model.attend_rows(hidden)
+        return self.lm_head(hidden)
+
     def prefill(self, batch: Batch, cache: KVCache) -> tuple[Array, KVCache]:
         """Runs the (left-padded) prompt into an empty `cache`; returns the last position's logits [B, V] and it."""
         embeds, deepstack = self.embed(batch)
         hidden, cache = self.language_model(embeds, batch.positions, batch.attention_mask, deepstack, cache)
-        return self.logits(hidden[:, -1]), cache
+        return self.next_logits(hidden[:, -1]), cache
 
     def decode_step(self, tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
         """One token per row: tokens [B], positions [3, B] → (logits [B, V], cache advanced by one slot).
 
-        The new token joins segment 1, so the prompt's real tokens must carry attention_mask 1 (no packing).
+        The new token joins segment 1, so the prompt's real tokens must carry attention_mask 1 (no packing). With a
+        per-layer cache (`KVCache.per_layer`) `language_model/layers` may be split (`text.split_layers`).
         """
         ids = tokens[:, None]
         embeds = self.language_model.embed(ids)
         hidden, cache = self.language_model(embeds, positions[:, :, None], jnp.ones_like(ids, jnp.int32), None, cache)
-        return self.logits(hidden[:, 0]), cache
+        return self.next_logits(hidden[:, 0]), cache

@@ -46,10 +46,15 @@ _INIT = nn.initializers.normal(0.02)  # HF initializer_range
 
 
 class KVCache(flax.struct.PyTreeNode):
-    """Per-layer keys and values of a static maximum length S; the layers axis leads so the cache scans with them."""
+    """Per-layer keys and values of a static maximum length S; the layers axis leads so the cache scans with them.
 
-    k: Array  # [L, B, S, K, H]
-    v: Array  # [L, B, S, K, H]
+    `k` and `v` are either stacked, `[L, B, S, K, H]`, or one buffer per layer, tuples of L `[B, S, K, H]` arrays
+    (`per_layer`): what the decode loop carries, so that a step writes each layer's new slot in place and attention
+    reads the layer's buffer whole (slicing a stacked cache copies one layer in and out at every step).
+    """
+
+    k: Array | tuple[Array, ...]  # [L, B, S, K, H], or L x [B, S, K, H]
+    v: Array | tuple[Array, ...]  # as k
     segment_ids: Array  # [B, S] int32; 0 = empty slot or padding
     index: Array  # [] int32, the next slot to write
 
@@ -63,6 +68,26 @@ class KVCache(flax.struct.PyTreeNode):
             segment_ids=jnp.zeros((batch_size, max_length), jnp.int32),
             index=jnp.zeros((), jnp.int32),
         )
+
+    @property
+    def is_per_layer(self) -> bool:
+        return isinstance(self.k, tuple)
+
+    def per_layer(self) -> KVCache:
+        """The same cache with one buffer per layer (a copy of each layer, once)."""
+        if self.is_per_layer:
+            return self
+        return self.replace(k=tuple(self.k), v=tuple(self.v))
+
+
+def split_layers(layers: Any, num_layers: int) -> tuple[Any, ...]:
+    """The stacked `layers/` parameter tree (leading `layers` axis) → a tuple of `num_layers` per-layer trees.
+
+    For decoding: with every layer's weights in buffers of their own, the decode loop reads them in place, where a
+    slice of the stacked tree is copied at every step (XLA:CPU hands a matmul whole buffers). `TextDecoder` accepts
+    `layers/` in either form when it runs over a per-layer cache.
+    """
+    return tuple(jax.tree.map(lambda a, i=i: a[i], layers) for i in range(num_layers))
 
 
 def _dtype(config: ModelConfig) -> jnp.dtype:
@@ -225,6 +250,16 @@ class TextDecoder(nn.Module):
         """Tied LM head: [B, T, D] → [B, T, V] = h @ embedding.T."""
         return self.embed_tokens.attend(h)
 
+    def attend_rows(self, h: Array) -> Array:
+        """Tied LM head at one position per row: [B, D] → [B, V], computed as `(embedding @ h.T).T`.
+
+        Same products as `attend`; with the [V, D] table as the left operand XLA:CPU runs a matrix-vector product at
+        B = 1 (for `h @ embedding.T` it emits a loop over the transposed table), and a reduction over V of the
+        result (argmax) reads [V, B] with B contiguous.
+        """
+        dtype = _dtype(self.config)
+        return jnp.dot(self.embed_tokens.embedding.astype(dtype), h.astype(dtype).T).T
+
     def __call__(
         self,
         embeds: Array,
@@ -251,7 +286,9 @@ class TextDecoder(nn.Module):
         shared = {"rope": mrope(positions, self.config.text), "attend": attend, "index": index, "deepstack": deepstack}
         layer_ids = jnp.arange(self.config.text.num_hidden_layers, dtype=jnp.int32)
         h = nn.with_logical_constraint(embeds, ("batch", "length", "act_embed"))
-        if self.config.runtime.scan_layers or self.is_initializing():
+        if cache is not None and cache.is_per_layer:
+            h, kv = self._per_layer(h, layer_ids, kv, shared)
+        elif self.config.runtime.scan_layers or self.is_initializing():
             h, kv = self.layers(h, (layer_ids, kv), shared)
         else:
             h, kv = self._unrolled(h, layer_ids, kv, shared)
@@ -263,3 +300,19 @@ class TextDecoder(nn.Module):
         """The scan's body applied layer by layer to slices of the same stacked `layers/` parameters."""
         layer = _layer_class(self.config)(self.config, parent=None)  # a detached copy, applied functionally
         return unrolled_scan(layer, self.variables["params"]["layers"], h, (layer_ids, kv), shared)
+
+    def _per_layer(
+        self, h: Array, layer_ids: Array, kv: tuple[tuple[Array, ...], tuple[Array, ...]], shared: dict[str, Any]
+    ) -> tuple[Array, tuple[tuple[Array, ...], tuple[Array, ...]]]:
+        """The layers one by one over a per-layer cache (`KVCache.per_layer`), each on its own weights: `layers/`
+        as `split_layers` gives them, or the stacked tree (then sliced here, which copies)."""
+        layer = _layer_class(self.config)(self.config, parent=None)
+        params = self.variables["params"]["layers"]
+        if not isinstance(params, tuple):
+            params = split_layers(params, self.config.text.num_hidden_layers)
+        keys, values = [], []
+        for i, layer_params in enumerate(params):
+            h, (k, v) = layer.apply({"params": layer_params}, h, (layer_ids[i], (kv[0][i], kv[1][i])), shared)
+            keys.append(k)
+            values.append(v)
+        return h, (tuple(keys), tuple(values))

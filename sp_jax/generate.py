@@ -25,7 +25,7 @@ from sp_jax import sharding
 from sp_jax.models.batch import Batch
 from sp_jax.models.config import ModelConfig
 from sp_jax.models.model import SpatialPointModel
-from sp_jax.models.text import KVCache
+from sp_jax.models.text import KVCache, split_layers
 
 Array = jax.Array
 
@@ -71,10 +71,20 @@ def filter_logits(logits: Array, sampling: SamplingConfig) -> Array:
     return logits
 
 
+def greedy_token(logits: Array) -> Array:
+    """`jnp.argmax(logits, axis=-1)` [B, V] → [B] int32 (the first maximum; the first NaN if a row has one), as a
+    max and a min over V: two plain reductions that XLA:CPU vectorises, where argmax's (value, index) reduction
+    runs an order of magnitude slower over a 151936-word vocabulary."""
+    top = jnp.max(logits, axis=-1, keepdims=True)
+    ids = jax.lax.broadcasted_iota(jnp.int32, logits.shape, logits.ndim - 1)
+    hit = (logits == top) | jnp.isnan(logits)
+    return jnp.min(jnp.where(hit, ids, logits.shape[-1]), axis=-1)
+
+
 def next_token(logits: Array, sampling: SamplingConfig, rng: Array) -> Array:
     """logits [B, V] → token ids [B] int32 (argmax, or a draw from the filtered distribution)."""
     if not sampling.do_sample:
-        return jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        return greedy_token(logits)
     return jax.random.categorical(rng, filter_logits(logits, sampling), axis=-1).astype(jnp.int32)
 
 
@@ -198,17 +208,22 @@ def _generate(
     b, t = batch.input_ids.shape
     # The last new token is never fed back, so the cache needs T + max_new_tokens - 1 slots.
     cache = KVCache.init(config, b, t + max_new_tokens - 1, jnp.dtype(config.runtime.dtype))
-    variables = {"params": params}
-    first, cache = model.apply(variables, batch, cache, method="prefill")
+    first, cache = model.apply({"params": params}, batch, cache, method="prefill")
     lengths = jnp.sum(batch.attention_mask != 0, axis=-1).astype(jnp.int32)
+    # The loop carries one cache buffer per layer and reads each layer's weights from a buffer of its own (split
+    # once here): slices of the stacked layers would be copied at every step.
+    lm = params["language_model"]
+    layers = split_layers(lm["layers"], config.text.num_hidden_layers)
+    step_variables = {"params": {**params, "language_model": {**lm, "layers": layers}}}
 
     def step(tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
-        return model.apply(variables, tokens, jnp.broadcast_to(positions, (3, b)), cache, method="decode_step")
+        positions = jnp.broadcast_to(positions, (3, b))
+        return model.apply(step_variables, tokens, positions, cache, method="decode_step")
 
     return decode_loop(
         step,
         first,
-        cache,
+        cache.per_layer(),
         lengths + rope_deltas[:, 0].astype(jnp.int32),
         rng,
         max_new_tokens=max_new_tokens,

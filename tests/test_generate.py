@@ -120,3 +120,55 @@ def test_decode_loop_runs_to_max_new_tokens():
     )
     np.testing.assert_array_equal(tokens, [[0, 0, 0, 0, 0]])
     assert int(steps) == 5
+
+
+def test_greedy_token_is_argmax_first_maximum_and_nan():
+    """The two-reduction argmax of greedy decoding equals jnp.argmax: the first of tied maxima, the first NaN."""
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(6, 1000)).astype(np.float32)
+    logits[1, [17, 400, 999]] = 9.0  # ties: the first wins
+    logits[2, :] = -1.0  # all equal
+    logits[3, [5, 600]] = np.nan  # a NaN wins, the first one
+    logits[4, 0] = np.inf
+    logits[5, [3, 8]] = -np.inf
+    got = np.asarray(jax.jit(gen.greedy_token)(jnp.asarray(logits)))
+    np.testing.assert_array_equal(got, np.asarray(jnp.argmax(jnp.asarray(logits), axis=-1)))
+    np.testing.assert_array_equal(got[:5], [got[0], 17, 0, 5, 0])
+    assert got.dtype == np.int32
+
+
+def test_compiled_decode_loop_copies_no_layer_weights_and_no_stacked_cache():
+    """Inside the compiled decode loop no instruction produces a per-layer weight or the stacked [L, B, S, K, H]
+    cache: the layers' weights are read from buffers of their own (`split_layers`, once per call) and each layer's
+    cache buffer is updated in place. Slicing the stacked layer tree or cache in the loop copies them at every step
+    (docs/performance.md: about 10-20% of a decode step of the bench model)."""
+    import re
+
+    from flax import linen as nn
+    from hf_reference import tiny_config
+
+    from sp_jax.models.batch import Batch
+    from sp_jax.models.model import init_params
+
+    config = tiny_config(text={"intermediate_size": 136})  # a width no activation has
+    params = nn.unbox(jax.eval_shape(lambda: init_params(config, jax.random.key(0))))
+    b, t, new = 2, 8, 4
+    ids = np.full((b, t), 7, np.int32)
+    batch = Batch(
+        input_ids=ids,
+        attention_mask=np.ones_like(ids),
+        positions=np.broadcast_to(np.arange(t, dtype=np.int32), (3, b, t)).copy(),
+    )
+    kw = dict(config=config, max_new_tokens=new, eos_ids=(-1,), pad_id=0)
+    hlo = gen.generate_jit.lower(params, batch, jnp.zeros((b, 1), jnp.int32), jax.random.key(0), **kw).compile()
+    tc = config.text
+    layers = jax.tree.leaves(params["language_model"]["layers"])  # stacked: [L, ...]
+    shapes = {f"f32[{','.join(map(str, a.shape[1:]))}]" for a in layers if a.ndim >= 3}
+    shapes.add(f"f32[{tc.num_hidden_layers},{b},{t + new - 1},{tc.num_key_value_heads},{tc.head_dim}]")
+    produced = []
+    for line in hlo.as_text().splitlines():
+        m = re.match(r"\s*(?:ROOT )?%\S+ = (f32\[[\d,]*\])\S* ([\w-]+)\(.*op_name=\"([^\"]*)\"", line)
+        if m and "decode_step" in m[3] and m[1] in shapes and m[2] not in ("parameter", "get-tuple-element", "tuple"):
+            produced.append(line.strip()[:200])
+    assert len(shapes) >= 6
+    assert not produced, "\n".join(produced)

@@ -14,7 +14,7 @@ import torch
 from hf_reference import tiny_config, tiny_hf_model
 
 from sp_jax.input_pipeline.positions import rope_index, token_types
-from sp_jax.models.text import KVCache, TextDecoder
+from sp_jax.models.text import KVCache, TextDecoder, split_layers
 
 # Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
 pytestmark = pytest.mark.highest_precision
@@ -207,6 +207,31 @@ def test_kv_cache_prefill_then_decode_equals_full_forward(reference):
         steps.append(np.asarray(h)[:, 0])
     np.testing.assert_allclose(np.stack(steps, 1), np.asarray(full)[:, prompt:], atol=1e-5, rtol=0)
     assert int(cache.index) == ids.shape[1]
+
+
+def test_per_layer_cache_and_split_layers_decode_like_the_stacked_cache(reference):
+    """Generation's decode layout (one cache buffer per layer, `layers/` split per layer) gives the stacked cache's
+    hidden states and cache contents; the stacked `layers/` tree with a per-layer cache too."""
+    _, params = reference
+    ids, mask, positions = batch_with_padding()
+    prompt = ids.shape[1] - 3
+    cache = KVCache.init(CONFIG, batch_size=2, max_length=ids.shape[1] + 2)
+    prompt_cols = (ids[:, :prompt], mask[:, :prompt], positions[:, :, :prompt])
+    _, cache = run(params, CONFIG, *prompt_cols, deepstack_inputs(ids, prompt)[1], cache)
+    split = {**params, "layers": split_layers(params["layers"], CONFIG.text.num_hidden_layers)}
+    assert len(split["layers"]) == CONFIG.text.num_hidden_layers
+    stacked, per_layer, per_layer_stacked_params = cache, cache.per_layer(), cache.per_layer()
+    assert per_layer.is_per_layer and not stacked.is_per_layer
+    for t in range(prompt, ids.shape[1]):
+        cols = (ids[:, t : t + 1], mask[:, t : t + 1], positions[:, :, t : t + 1], None)
+        want, stacked = run(params, CONFIG, *cols, stacked)
+        got, per_layer = run(split, CONFIG, *cols, per_layer)
+        also, per_layer_stacked_params = run(params, CONFIG, *cols, per_layer_stacked_params)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5, rtol=0)
+        np.testing.assert_allclose(np.asarray(also), np.asarray(want), atol=1e-5, rtol=0)
+    for name in ("k", "v"):
+        np.testing.assert_allclose(np.stack(getattr(per_layer, name)), getattr(stacked, name), atol=1e-5, rtol=0)
+    assert int(per_layer.index) == int(stacked.index) == ids.shape[1]
 
 
 def test_parameter_tree_and_logical_axes():
