@@ -13,7 +13,7 @@ from sp_jax import sharding
 from sp_jax.configs.common import model_config_from
 from sp_jax.input_pipeline import pipeline, tfds_builder
 from sp_jax.models.adapter import build_model
-from sp_jax.train import loss, trainer
+from sp_jax.train import loss, metrics, trainer
 
 STEPS = 2
 
@@ -37,6 +37,7 @@ def test_vocabulary_is_every_token_of_the_examples(data_path):
 def test_rows_outside_stay_tied_and_the_loss_is_the_full_vocabulary_loss(data_path, tmp_path):
     c = config(data_path, vocab_rows=True, seed=3)
     c.stage2.num_steps = STEPS
+    c.train.peak_flops = 1e12  # a known peak: the logged MFU gives back the FLOPs the trainer counted
     model_cfg = model_config_from(c)
     result = trainer.train(c, tmp_path / "run")
     vocab = pipeline.data_vocabulary(c.data, model_cfg)
@@ -53,3 +54,16 @@ def test_rows_outside_stay_tied_and_the_loss_is_the_full_vocabulary_loss(data_pa
     first = next(it)
     ce, aux = jax.jit(lambda p, b: loss.loss_sums(full, p, b, 1, c.train.logits_chunk))(initial, first)
     np.testing.assert_allclose(result.history[0]["loss"], float(ce / aux["tokens"]), rtol=1e-5)
+
+    # The logged MFU counts the head the step computes: the cut head's N + 1 columns, not the 151936 rows.
+    step1 = result.history[0]
+    cut_cfg = model_cfg.replace(text={"vocab_size": len(vocab) + 1})
+    counted = metrics.train_flops_per_step(
+        cut_cfg,
+        c.train.batch_size,
+        c.data.seq_len,
+        step1["tokens"],
+        metrics.image_patches(first),
+        metrics.segment_lengths(first),
+    )
+    np.testing.assert_allclose(step1["mfu"] * step1["step_time"] * 1e12 * jax.device_count(), counted, rtol=1e-9)

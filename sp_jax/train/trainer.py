@@ -192,11 +192,11 @@ class _StepLog:
     """Metrics of the step dispatched last, fetched only after the next one is queued (the device never waits on the
     host); a non-finite loss stops the run before anything of that step is saved."""
 
-    def __init__(self, config: ml_collections.ConfigDict, model_cfg: ModelConfig, total: int, writer, bar, ckpt):
+    def __init__(self, config: ml_collections.ConfigDict, flops_cfg: ModelConfig, total: int, writer, bar, ckpt):
         tc = config.train
         self.log_every, self.total, self.writer, self.bar, self.ckpt = tc.log_every, total, writer, bar, ckpt
         self.peak = metrics.device_peak_flops(tc.peak_flops) * jax.device_count()
-        self.flops = functools.partial(metrics.train_flops_per_step, model_cfg, tc.batch_size, config.data.seq_len)
+        self.flops = functools.partial(metrics.train_flops_per_step, flops_cfg, tc.batch_size, config.data.seq_len)
         self.history: list[dict[str, float]] = []
         self.pending: tuple[int, dict, dict] | None = None  # (step, device metrics, host stats)
         self.last_done = time.perf_counter()
@@ -308,7 +308,9 @@ def train(
         state = fresh_state(layout, params)
     writer = metrics.MetricsWriter(workdir, enabled=lead)
     bar = tqdm(total=total, initial=int(state.step), disable=not lead, desc=f"stage {stage}", dynamic_ncols=True)
-    log = _StepLog(config, model_cfg, total, writer, bar, ckpt)
+    # MFU counts the head the step computes: under train.vocab_rows, the cut head's N + 1 columns, not V.
+    flops_cfg = model_cfg if model.vocab is None else model_cfg.replace(text={"vocab_size": len(model.vocab.columns)})
+    log = _StepLog(config, flops_cfg, total, writer, bar, ckpt)
     config_json = config.to_dict()
     step_fn = batch_sh = None
     preempted = False
