@@ -23,6 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 import test_grounding as task_lib  # noqa: E402  (the test is the one source of the task and its training loop)
 
+from sp_jax.configs import common  # noqa: E402
 from sp_jax.configs import demo as demo_config  # noqa: E402
 from sp_jax.configs import mini as mini_config  # noqa: E402
 
@@ -56,6 +57,17 @@ def scenes(colours: int, named: bool, single: float) -> task_lib.Scenes:
     return make
 
 
+def demo_of_width(width: int):
+    """The demo's model shape (4 text layers, DeepStack 0 and 1) at another `tiny_model` width."""
+
+    def get_config(arg: str | None = None):
+        c = demo_config.get_config(arg)
+        c.model.update(common.tiny_model(width=width, vision_layers=2, text_layers=4, deepstack=(0, 1)))
+        return c
+
+    return get_config
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
@@ -67,9 +79,11 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=task_lib.STEPS)
     p.add_argument("--lr", type=float, default=task_lib.LR)
     p.add_argument("--batch", type=int, default=task_lib.BATCH)
+    p.add_argument("--width", type=int, default=64, help="--model demo: its tiny_model width (the demo's: 64)")
+    p.add_argument("--train", type=int, default=task_lib.TRAIN, help="training frames (the held-out 64 are extra)")
     args = p.parse_args()
-    task_lib.SQUARE = tuple(args.square)
-    get_config = (demo_config if args.model == "demo" else mini_config).get_config
+    task_lib.SQUARE, task_lib.TRAIN = tuple(args.square), args.train
+    get_config = demo_of_width(args.width) if args.model == "demo" else mini_config.get_config
     for seed in args.seeds:
         start = time.time()
         task = task_lib.make_task(seed, scenes(args.colours, args.named, args.single), get_config)
