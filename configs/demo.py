@@ -17,8 +17,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # The layers unrolled, not scanned: the same parameter tree, and a tiny model's step is small-op bound, so XLA's
     # fusion across layer boundaries pays (0.41 -> 0.33 s per step of 8, RGB-only, measured with other jobs at nice 19).
     c.model.runtime.scan_layers = False
-    # Synthetic answers reach 66 supervised tokens (4 points + <|im_end|>); 48 stopped training at the first such row.
-    c.data.update(seq_len=176, max_answer_tokens=80, image_size=128)
+    # Synthetic answers reach 91 supervised tokens (data seed 1: 6 points + <|im_end|>); 80 refused that data set.
+    c.data.update(seq_len=176, max_answer_tokens=96, image_size=128)
     # lr 1e-3, not the grounding test's 3e-3: every synthetic query names its object by colour, size and shape, and
     # experiments/grounding_lab/ measured that binding a named object is not learnt at 3e-3 (gap <= 0.014 in 720-2000
     # steps) but is at 1e-3 - 1e-4 (0.10-0.21 in 720 steps). On the demo data (RGB-only, batch 32) lr 3e-3 stays on the

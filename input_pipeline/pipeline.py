@@ -30,6 +30,7 @@ import jax
 import ml_collections
 import numpy as np
 
+from sp_jax.errors import UserError
 from sp_jax.input_pipeline import packing, tfds_builder
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.models.batch import Batch, batch_axes
@@ -200,7 +201,7 @@ def make_packed_dataset(
 def check_answer_budget(
     answers: Sequence[tuple[str, str]], processor: processor_lib.Processor, max_answer_tokens: int
 ) -> int:
-    """The longest supervised answer (tokens incl. `<|im_end|>`) of `answers` [(id, text)]; raises ValueError naming
+    """The longest supervised answer (tokens incl. `<|im_end|>`) of `answers` [(id, text)]; raises UserError naming
     the longest record when it exceeds `max_answer_tokens` (a sample that long would stop training mid-run)."""
     counts = processor.supervised_tokens([a for _, a in answers])
     if not counts:
@@ -208,7 +209,7 @@ def check_answer_budget(
     longest = int(max(range(len(counts)), key=counts.__getitem__))
     if counts[longest] > max_answer_tokens:
         n_over = sum(c > max_answer_tokens for c in counts)
-        raise ValueError(
+        raise UserError(
             f"record {answers[longest][0]!r}: its answer is {counts[longest]} tokens (with <|im_end|>), over "
             f"config.data.max_answer_tokens = {max_answer_tokens} ({n_over} of {len(counts)} records are); set "
             f"config.data.max_answer_tokens >= {counts[longest]}"

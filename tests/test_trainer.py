@@ -19,6 +19,7 @@ import pytest
 from helpers import tiny_lm
 
 from sp_jax.configs import common, mini
+from sp_jax.errors import UserError
 from sp_jax.eval import run as eval_run
 from sp_jax.input_pipeline import tfds_builder
 from sp_jax.models.adapter import build_model
@@ -106,8 +107,9 @@ def test_resume_refuses_to_cross_stages_and_stage_errors(data_path, tmp_path):
         trainer.train(spatial, tmp_path / "s2", model=tiny_lm())
     too_long = config(data_path)
     too_long.data.max_answer_tokens = 4
-    # Caught when the pipeline starts, naming the record, not at the step that meets it.
-    with pytest.raises(ValueError, match=r"record '.*': its answer is \d+ tokens .*max_answer_tokens = 4"):
+    # Caught when the pipeline starts, naming the record, not at the step that meets it; a UserError, so the command
+    # line prints it in one line (the demo on data seed 1 once died of it with a traceback).
+    with pytest.raises(UserError, match=r"record '.*': its answer is \d+ tokens .*max_answer_tokens = 4"):
         trainer.train(too_long, tmp_path / "long", model=tiny_lm())
 
 
