@@ -101,6 +101,7 @@ def base_config() -> ml_collections.ConfigDict:
             "packing_bins": 0,  # packing: open rows first fit picks from (0 = 4 x the global micro-batch)
             "shuffle_seed": 0,
             "num_workers": 0,
+            "prefetch": 2,  # batches processed ahead of the step by background threads (each one held in memory)
         }
     )
     c.mesh = ml_collections.ConfigDict({"data": -1, "fsdp": 1, "tensor": 1})

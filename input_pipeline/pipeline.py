@@ -120,6 +120,14 @@ def _records(source: Sequence[dict[str, Any]], seed: int, num_epochs: int | None
     return grain.MapDataset.source(source).shuffle(seed=seed).repeat(num_epochs)
 
 
+def read_options(prefetch: int, items_per_batch: int = 1) -> grain.ReadOptions:
+    """Background read-ahead of `prefetch` batches (`items_per_batch` dataset items each) on `prefetch` threads.
+
+    Bounded on purpose: grain's default (16 threads, 500 items) held 500 demo batches, 12 GB, and its threads took the
+    cores from the compile and the first steps. 0 reads each item when the step asks for it."""
+    return grain.ReadOptions(num_threads=max(prefetch, 1), prefetch_buffer_size=prefetch * items_per_batch)
+
+
 def make_dataset(
     source: Sequence[dict[str, Any]],
     processor: processor_lib.Processor,
@@ -166,6 +174,7 @@ def make_packed_dataset(
     shard_count: int = 1,
     num_epochs: int | None = None,
     num_workers: int = 0,
+    prefetch: int = 2,
 ) -> grain.IterDataset:
     """This process's `batch_size` rows of each global batch of packed rows (`input_pipeline.packing`):
     `batch_size x shard_count` rows of `seq_len` tokens and `patches_per_row` patches per tower, each row holding as
@@ -175,7 +184,8 @@ def make_packed_dataset(
 
     `num_workers` > 0 processes records in grain worker processes (`mp_prefetch`, which hands them back in order);
     packing and collation stay in this process, so the rows are those of `num_workers = 0` (packing in each worker
-    would first-fit each worker's share of the records into different rows).
+    would first-fit each worker's share of the records into different rows). `prefetch`: batches' worth of records
+    (`batch_size x shard_count` each) processed ahead (`read_options`).
     """
     vision = processor.model_config.vision
     if patches_per_row <= 0 or patches_per_row % vision.merge_unit:
@@ -183,7 +193,7 @@ def make_packed_dataset(
     _check_shard(shard_index, shard_count, batch_size)
     rows = batch_size * shard_count
     ds = _records(source, seed, num_epochs).map(ProcessRecord(processor, max_patches=patches_per_row))
-    ds = ds.to_iter_dataset()
+    ds = ds.to_iter_dataset(read_options(prefetch, rows))
     if num_workers > 0:
         ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
     ds = packing.pack(
@@ -242,7 +252,8 @@ def make_iterator(
     """The training iterator for `config.data` and the number of records in the split (all shards).
 
     data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W); 0 = native
-      resolution, `min_pixels` / `max_pixels`), `num_workers`, `shuffle_seed` (used unless `seed` is given);
+      resolution, `min_pixels` / `max_pixels`), `num_workers`, `prefetch` (batches read ahead, `read_options`),
+      `shuffle_seed` (used unless `seed` is given);
       `packing` (bool) with `patches_per_row` and `packing_bins` (0 = 4 x the global micro-batch) for packed batches.
     batch_size: per process (rows, when packing): each global batch is `batch_size x shard_count` rows, the same
       whatever the number of processes. Shards default to `grain.sharding.ShardByJaxProcess()`.
@@ -271,10 +282,11 @@ def make_iterator(
             patches_per_row=data_config.patches_per_row,
             num_bins=data_config.get("packing_bins", 0),
             num_workers=data_config.num_workers,
+            prefetch=data_config.prefetch,
             **kwargs,
         )
     else:
-        ds = make_dataset(source, processor, **kwargs).to_iter_dataset()
+        ds = make_dataset(source, processor, **kwargs).to_iter_dataset(read_options(data_config.prefetch))
         if data_config.num_workers > 0:
             ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=data_config.num_workers))
     return iter(ds), len(source)

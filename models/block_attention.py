@@ -106,6 +106,15 @@ class _Layout:
         return x.reshape(b, self.nb * self.block, n, h)[:, :length]
 
 
+def _loop(lay: _Layout, body, init):
+    """`body(d, carry)` for the steps d = 0 .. lay.steps - 1. A row of one block always takes exactly one step: it is
+    then called once, outside a `while` loop, so XLA fuses it with what surrounds it (an unpacked short row's
+    attention is then plain dense attention)."""
+    if lay.nb == 1:
+        return body(jnp.int32(0), init)
+    return jax.lax.fori_loop(0, lay.steps, body, init)
+
+
 def _forward(q, k, v, segment_ids, causal, block):
     lay = _Layout(q, k, v, segment_ids, causal, block)
     b, nb, t, kv, g, h = lay.q.shape
@@ -122,7 +131,7 @@ def _forward(q, k, v, segment_ids, causal, block):
         return m_new, total * alpha + p.sum(-1), acc * alpha[..., None] + pv
 
     init = (stat - jnp.inf, stat, jnp.zeros((b, nb, kv, g, t, h), jnp.float32))
-    m, total, acc = jax.lax.fori_loop(0, lay.steps, body, init)  # every query sees itself: total > 0
+    m, total, acc = _loop(lay, body, init)  # every query sees itself: total > 0
     out = (acc / total[..., None]).transpose(0, 1, 4, 2, 3, 5)  # [B, I, T, K, G, H]
     return lay.unblock(out).astype(q.dtype), m + jnp.log(total)
 
@@ -158,7 +167,7 @@ def _attention_bwd(causal, block, residuals, d_out):
         return dq, dk.at[rows, j].add(dk_d), dv.at[rows, j].add(dv_d)  # several query blocks may share key block j
 
     zeros = jnp.zeros(lay.k.shape, jnp.float32)
-    dq, dk, dv = jax.lax.fori_loop(0, lay.steps, body, (jnp.zeros(lay.q.shape, jnp.float32), zeros, zeros))
+    dq, dk, dv = _loop(lay, body, (jnp.zeros(lay.q.shape, jnp.float32), zeros, zeros))
     unblock_kv = lambda x, like: x.reshape(b, nb * block, kv, h)[:, : like.shape[1]].astype(like.dtype)
     return lay.unblock(dq).astype(q.dtype), unblock_kv(dk, k), unblock_kv(dv, v), None
 
@@ -172,7 +181,8 @@ def segment_attention(q: Array, k: Array, v: Array, segment_ids: Array, *, causa
     Args:
       q: `[B, L, N, H]`; k, v: `[B, L, K, H]` (self-attention: keys at the queries' slots), N a multiple of K.
       segment_ids: `[B, L]` int; > 0 a segment, <= 0 padding (attends to itself only).
-      causal: a query also never sees a later slot. block: slots per block (L is padded to a multiple).
+      causal: a query also never sees a later slot. block: slots per block (L is padded to a multiple; a row of at
+        most `block` slots is one block of its own length).
 
     Returns:
       `[B, L, N, H]` in the dtype of `q`; differentiable w.r.t. q, k, v.
@@ -181,4 +191,4 @@ def segment_attention(q: Array, k: Array, v: Array, segment_ids: Array, *, causa
         raise ValueError(f"segment_attention: q {q.shape}, k {k.shape}, v {v.shape}")
     if segment_ids.shape != q.shape[:2]:
         raise ValueError(f"segment_attention: segment_ids {segment_ids.shape}, expected {q.shape[:2]}")
-    return _attention(q, k, v, segment_ids, causal, block)
+    return _attention(q, k, v, segment_ids, causal, min(block, q.shape[1]))  # a shorter row is one block

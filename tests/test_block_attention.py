@@ -35,7 +35,7 @@ def qkv():
 
 
 @pytest.mark.parametrize("causal", [True, False])
-@pytest.mark.parametrize("block", [4, 16])
+@pytest.mark.parametrize("block", [4, 16, 64])  # 64 > L: one block of L slots
 def test_equals_dense_masked_attention_and_its_gradients(qkv, causal, block):
     q, k, v, w = qkv
     seg = segments()
@@ -68,3 +68,16 @@ def test_only_the_key_blocks_the_segments_need_are_visited():
     first, last, _ = block_attention.key_blocks(jnp.asarray(short)[None], False, 8)  # a sample spans two blocks
     assert first.tolist() == [[0, 0, 2, 2, 4, 4, 6, 6, 8, 8, 10, 10, 12, 12, 14, 14]]
     assert last.tolist() == [[1, 1, 3, 3, 5, 5, 7, 7, 9, 9, 11, 11, 13, 13, 15, 15]]
+
+
+def test_a_row_of_one_block_is_dense_attention_without_a_loop(qkv):
+    """A row that fits one block always takes one step: it runs outside a `while` loop (so XLA fuses it), forward
+    and backward; a row of several blocks loops."""
+    q, k, v, _ = qkv
+    seg = segments()
+
+    def program(block):
+        f = lambda q, k, v: block_attention.segment_attention(q, k, v, seg, causal=True, block=block).sum()
+        return jax.jit(jax.grad(f, argnums=(0, 1, 2))).lower(q, k, v).as_text()
+
+    assert "while" not in program(64) and "while" in program(16)

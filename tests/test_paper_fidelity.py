@@ -216,7 +216,7 @@ def test_pipeline_start_names_the_record_whose_answer_is_too_long(tmp_path):
     data = ml_collections.ConfigDict(
         dict(path=str(path), split="train", seq_len=512, max_answer_tokens=96, image_size=32, shuffle_seed=0)
     )
-    data.num_workers = 0
+    data.num_workers, data.prefetch = 0, 2
     config = ModelConfig().replace(depth={"input": "none"})
     with pytest.raises(ValueError, match=r"record 's1'.* 137 tokens .*max_answer_tokens = 96"):
         pipeline.make_iterator(data, config, batch_size=1)

@@ -1,6 +1,7 @@
 """grain pipeline on a tiny TFDS data set: static shapes, determinism, exact resume, disjoint shards, named errors."""
 
 import re
+import time
 
 import jax
 import ml_collections
@@ -44,7 +45,7 @@ def processor():
     return proc.Processor(CONFIG, proc.ProcessorConfig(image_size=(32, 32), max_length=SEQ_LEN), tk.load_tokenizer())
 
 
-def _data_config(path, workers=0):
+def _data_config(path, workers=0, prefetch=2):
     return ml_collections.ConfigDict(
         dict(
             path=str(path),
@@ -54,6 +55,7 @@ def _data_config(path, workers=0):
             image_size=32,
             shuffle_seed=7,
             num_workers=workers,
+            prefetch=prefetch,
         )
     )
 
@@ -80,6 +82,21 @@ def test_batches_have_static_shapes_and_match_the_processor(dataset_dir, process
     records = [by_question[q] for q in _question_ids(batch, processor.tokenizer)]
     examples = [processor(r["rgb"], r["depth_mm"], r["question"], r["answer"], r["intrinsics"]) for r in records]
     _assert_batches_equal(batch, proc.collate(examples, CONFIG.vision, SEQ_LEN, patches_per_row=4))
+
+
+@pytest.mark.parametrize("prefetch", [0, 2])
+def test_read_ahead_is_bounded_by_data_prefetch(dataset_dir, processor, monkeypatch, prefetch):
+    """Background threads process at most `data.prefetch` batches beyond the one taken. grain's default read-ahead
+    (500 items on 16 threads) held 500 demo batches, 12 GB; here it would process the repeated 10 records many times
+    over while the test waits."""
+    processed = []
+    process = pipeline.ProcessRecord.map
+    monkeypatch.setattr(pipeline.ProcessRecord, "map", lambda self, r: processed.append(1) or process(self, r))
+    config = _data_config(dataset_dir, prefetch=prefetch)
+    it, _ = pipeline.make_iterator(config, CONFIG, batch_size=BATCH, tokenizer=processor.tokenizer)
+    next(it)
+    time.sleep(1.0)  # room for the threads to run ahead (a slow machine only makes the count smaller)
+    assert len(processed) <= (1 + prefetch) * BATCH, len(processed)
 
 
 def test_restore_reproduces_the_next_batches_and_seed_fixes_the_order(dataset_dir, processor):
