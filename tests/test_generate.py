@@ -172,3 +172,73 @@ def test_compiled_decode_loop_copies_no_layer_weights_and_no_stacked_cache():
             produced.append(line.strip()[:200])
     assert len(shapes) >= 6
     assert not produced, "\n".join(produced)
+
+
+def test_left_padded_rows_decode_the_same_logits_as_each_prompt_alone(monkeypatch):
+    """Every decode step of a left-padded batch gives each padded row the full next-token logits [V] that its prompt
+    gets alone (no padding), to 1e-5 of the largest |logit| (float32 noise: ~2e-7 of it). Each prompt is an image
+    (rope delta -2) and text of a different length (rows padded by 12, 7 and 0 tokens). A one-layer tiny Qwen3-VL
+    with random weights (three compiled generations). The logits are read out of the real decode
+    loop by wrapping its step function (`gen.decode_loop` patched for this test only), so the check covers
+    `_generate`'s position arithmetic and the cache slots, and does not rest on greedy tokens alone (a random model's
+    argmax can agree by chance; docs/testing.md). Decode positions that ignore the left padding (`lengths = T`)
+    move the shorter rows' logits by far more (docs/testing.md)."""
+    from hf_reference import tiny_config
+    from test_predict import random_params
+
+    from sp_jax.input_pipeline.positions import rope_index, token_types
+    from sp_jax.models.batch import Batch
+    from sp_jax.models.vision_layout import vision_inputs
+
+    config = tiny_config(
+        depth={"input": "none"}, text={"num_hidden_layers": 1}, vision={"depth": 1, "deepstack_visual_indexes": (0,)}
+    )
+    params = random_params(config)
+    m, new = config.vision.spatial_merge_size, 6
+    rng = np.random.default_rng(0)
+    image = [config.vision_start_token_id, *[config.image_token_id] * m * m, config.vision_end_token_id]
+    prompts = [image + rng.integers(0, 500, n).tolist() for n in (1, 6, 13)]  # 7, 12 and 19 tokens
+    grid = np.array([[1, 2 * m, 2 * m]])  # patches: 2x2 merged tokens, which take 2 positions (rope delta -2)
+    pixels = [rng.standard_normal((4 * m * m, config.vision.patch_dim)).astype(np.float32) for _ in prompts]
+    recorded: list[np.ndarray] = []
+    real_loop = gen.decode_loop
+
+    def recording_loop(step, first, cache, next_positions, rng, **kw):
+        """`decode_loop` whose step also hands its logits [B, V] to the host, in order (the prefill's first)."""
+
+        def recording_step(tok, pos, c):
+            logits, c = step(tok, pos, c)
+            jax.debug.callback(lambda x: recorded.append(np.asarray(x)), logits, ordered=True)
+            return logits, c
+
+        jax.debug.callback(lambda x: recorded.append(np.asarray(x)), first, ordered=True)
+        return real_loop(recording_step, first, cache, next_positions, rng, **kw)
+
+    monkeypatch.setattr(gen, "decode_loop", recording_loop)
+
+    def decode(rows: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Greedy decoding of `prompts[rows]` left padded to the longest → (tokens [b, new], logits [new, b, V])."""
+        t = max(len(prompts[i]) for i in rows)
+        ids = np.zeros((len(rows), t), np.int32)
+        for r, i in enumerate(rows):
+            ids[r, t - len(prompts[i]) :] = prompts[i]
+        mask = (np.arange(t) >= t - np.array([len(prompts[i]) for i in rows])[:, None]).astype(np.int32)
+        grids = np.repeat(grid, len(rows), 0)
+        positions, deltas = rope_index(ids, token_types(ids, config), grids, None, mask, m)
+        rgb = vision_inputs(grids, config.vision, pixel_values=np.concatenate([pixels[i] for i in rows]))
+        batch = Batch(input_ids=ids, attention_mask=mask, positions=positions, rgb=rgb)
+        kw = dict(config=config, max_new_tokens=new, eos_ids=(-1,), pad_id=0)
+        fn = jax.jit(lambda p, b, d: gen.generate(p, b, d, jax.random.key(0), **kw))  # a new trace: the patch acts
+        recorded.clear()
+        tokens, _ = fn(params, batch, deltas)
+        jax.effects_barrier()
+        assert (deltas == -2).all() and len(recorded) == new
+        return np.asarray(tokens), np.stack(recorded)
+
+    tokens, logits = decode([0, 1, 2])
+    for i in (0, 1):  # the padded rows
+        alone_tokens, alone_logits = decode([i])
+        scale = np.abs(alone_logits).max()
+        err = np.abs(logits[:, i] - alone_logits[:, 0]).max(-1)  # [new]: per decode step
+        assert (err <= 1e-5 * scale).all(), f"row {i}: max |logits - alone| per step {err} (largest |logit| {scale})"
+        np.testing.assert_array_equal(tokens[i], alone_tokens[0], err_msg=f"row {i}")
