@@ -1,4 +1,4 @@
-"""The CPU main job: a small SpatialPoint whose two stages (40 + 1500 steps of 32 samples) and evaluation on 300 bench
+"""The CPU main job: a small SpatialPoint whose two stages (40 + 1100 steps of 32 samples) and evaluation on 300 bench
 queries are sized for about 20 minutes on 2 cores (README: the measured run). The vocabulary stays Qwen's (151936
 rows: real token ids are used), but the LM head trains only the 130 token ids the synthetic data contains, the other
 rows tied to one (`train.vocab_rows`, exact; docs/architecture.md): the full head was about 60% of each step."""
@@ -17,9 +17,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # The layers unrolled, not scanned: the same parameter tree, and a tiny model's step is small-op bound, so XLA's
     # fusion across layer boundaries pays (0.41 -> 0.33 s per step of 8, RGB-only, measured with other jobs at nice 19).
     c.model.runtime.scan_layers = False
-    # Every row one attention block (text 176 slots, each image 64 patches): plain dense attention with no loop, which
-    # XLA fuses (1.8 -> 1.1 s per step of 32 on one core against blocks of 64; the demo does not pack).
-    c.model.runtime.attention_block = 256
     # Synthetic answers reach 91 supervised tokens (data seed 1: 6 points + <|im_end|>); 80 refused that data set.
     c.data.update(seq_len=176, max_answer_tokens=96, image_size=128)
     # lr 1e-3, not the grounding test's 3e-3: every synthetic query names its object by colour, size and shape, and
@@ -34,7 +31,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.stage1.groups = (("depth_visual/.*", {"lr_mult": 1.0, "name": "depth_tower"}), ("(?!depth_visual/).*", None))
     # Step counts, not epochs: the budget is wall time whatever --scenes is.
     c.stage1.update(num_steps=40)
-    c.stage2.update(num_steps=1500)
+    c.stage2.update(num_steps=1100)
     # eval_every: the demo's held-out learning curves (answer CE own / other image, token accuracy, feature rms).
     c.train.update(batch_size=32, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=100)
     c.train.vocab_rows = True
