@@ -1,4 +1,4 @@
-"""The CPU main job: a small SpatialPoint whose two stages (40 + 1100 steps of 32 samples) and evaluation on 300 bench
+"""The CPU main job: a small SpatialPoint whose two stages (40 + 1000 steps of 32 samples) and evaluation on 300 bench
 queries are sized for about 20 minutes on 2 cores (README: the measured run). The vocabulary stays Qwen's (151936
 rows: real token ids are used), but the LM head trains only the 130 token ids the synthetic data contains, the other
 rows tied to one (`train.vocab_rows`, exact; docs/architecture.md): the full head was about 60% of each step."""
@@ -31,7 +31,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.stage1.groups = (("depth_visual/.*", {"lr_mult": 1.0, "name": "depth_tower"}), ("(?!depth_visual/).*", None))
     # Step counts, not epochs: the budget is wall time whatever --scenes is.
     c.stage1.update(num_steps=40)
-    c.stage2.update(num_steps=1100)
+    c.stage2.update(num_steps=1000)
     # eval_every: the demo's held-out learning curves (answer CE own / other image, token accuracy, feature rms).
     c.train.update(batch_size=32, grad_accum=1, logits_chunk=32, log_every=5, ckpt_every=100, keep=2, eval_every=100)
     c.train.vocab_rows = True
