@@ -28,8 +28,9 @@ TINY = [
 
 
 def _run_demo(workdir: Path) -> subprocess.CompletedProcess:
-    # A subprocess on one CPU device: the suite's 8 simulated devices (conftest) would not divide a batch of 2.
-    env = {**os.environ, "XLA_FLAGS": "", "JAX_PLATFORMS": "cpu"}
+    # A subprocess on one CPU device: the suite's 8 simulated devices (conftest) would not divide a batch of 2. XLA
+    # backend level 0: the run is compile-bound (25 programs for 4 steps), and nothing here checks speed or last bits.
+    env = {**os.environ, "XLA_FLAGS": "--xla_backend_optimization_level=0", "JAX_PLATFORMS": "cpu"}
     cmd = [sys.executable, "-m", "sp_jax.cli", "demo", "--workdir", str(workdir), *TINY]
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
 
