@@ -102,6 +102,7 @@ def base_config() -> ml_collections.ConfigDict:
             "shuffle_seed": 0,
             "num_workers": 0,
             "prefetch": 2,  # batches processed ahead of the step by background threads (each one held in memory)
+            "cache_examples": False,  # keep each processed example in memory after its first epoch (RAM: all of them)
         }
     )
     c.mesh = ml_collections.ConfigDict({"data": -1, "fsdp": 1, "tensor": 1})

@@ -115,9 +115,34 @@ def _check_shard(shard_index: int, shard_count: int, batch_size: int) -> None:
         raise ValueError(f"batch_size = {batch_size}; expected > 0")
 
 
-def _records(source: Sequence[dict[str, Any]], seed: int, num_epochs: int | None) -> grain.MapDataset:
-    """The global record stream: `source` shuffled (reshuffled every epoch) and repeated, the same in every process."""
-    return grain.MapDataset.source(source).shuffle(seed=seed).repeat(num_epochs)
+class ProcessedOnce(Sequence[dict[str, Any]]):
+    """`source` with `process` applied, each record processed on its first read and then kept in memory.
+
+    Processing is a pure function of the record, so a cached example equals a fresh one; every later epoch reads it
+    back instead of decoding its images and tokenising its texts again. Each worker process holds its own cache."""
+
+    def __init__(self, source: Sequence[dict[str, Any]], process: ProcessRecord):
+        self.source, self.process = source, process
+        self.examples: dict[int, dict[str, Any]] = {}
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        example = self.examples.get(index)
+        if example is None:
+            example = self.examples[index] = self.process.map(self.source[index])
+        return example
+
+
+def _examples(
+    source: Sequence[dict[str, Any]], process: ProcessRecord, seed: int, num_epochs: int | None, cache: bool
+) -> grain.MapDataset:
+    """The global stream of processed examples: `source` shuffled (reshuffled every epoch), repeated and processed,
+    the same in every process. `cache`: each record is processed once (`ProcessedOnce`), the same stream."""
+    if cache:
+        return grain.MapDataset.source(ProcessedOnce(source, process)).shuffle(seed=seed).repeat(num_epochs)
+    return grain.MapDataset.source(source).shuffle(seed=seed).repeat(num_epochs).map(process)
 
 
 def read_options(prefetch: int, items_per_batch: int = 1) -> grain.ReadOptions:
@@ -138,12 +163,14 @@ def make_dataset(
     shard_index: int = 0,
     shard_count: int = 1,
     num_epochs: int | None = None,
+    cache: bool = False,
 ) -> grain.MapDataset:
     """This process's `batch_size` rows of each global batch of `batch_size x shard_count` samples of `source`
     (random access to decoded records: only this process's records are read), as a grain MapDataset.
 
     `num_epochs=None` repeats forever (reshuffling every epoch), so all processes can always take a step; a finite
-    count ends after that many passes, dropping the last incomplete global batch. Needs a fixed
+    count ends after that many passes, dropping the last incomplete global batch. `cache`: keep every processed
+    example in memory after its first use (`ProcessedOnce`; the same batches). Needs a fixed
     `processor.config.image_size` so that every batch has the same number of patches.
     """
     if processor.config.image_size is None:
@@ -155,7 +182,7 @@ def make_dataset(
     vision = processor.model_config.vision
     h, w = processor.config.image_size
     patches = (h // vision.patch_size) * (w // vision.patch_size)
-    ds = _records(source, seed, num_epochs).map(ProcessRecord(processor))
+    ds = _examples(source, ProcessRecord(processor), seed, num_epochs, cache)
     # Consecutive blocks of `batch_size` samples; process i takes blocks i, i + n, ...: rows i·b.. of each global batch.
     ds = ds.batch(batch_size, drop_remainder=True, batch_fn=Collate(vision, seq_len, patches, processor.pad_id))
     return ds[: len(ds) // shard_count * shard_count][shard_index::shard_count]
@@ -175,6 +202,7 @@ def make_packed_dataset(
     num_epochs: int | None = None,
     num_workers: int = 0,
     prefetch: int = 2,
+    cache: bool = False,
 ) -> grain.IterDataset:
     """This process's `batch_size` rows of each global batch of packed rows (`input_pipeline.packing`):
     `batch_size x shard_count` rows of `seq_len` tokens and `patches_per_row` patches per tower, each row holding as
@@ -185,14 +213,14 @@ def make_packed_dataset(
     `num_workers` > 0 processes records in grain worker processes (`mp_prefetch`, which hands them back in order);
     packing and collation stay in this process, so the rows are those of `num_workers = 0` (packing in each worker
     would first-fit each worker's share of the records into different rows). `prefetch`: batches' worth of records
-    (`batch_size x shard_count` each) processed ahead (`read_options`).
+    (`batch_size x shard_count` each) processed ahead (`read_options`). `cache`: as in `make_dataset` (per worker).
     """
     vision = processor.model_config.vision
     if patches_per_row <= 0 or patches_per_row % vision.merge_unit:
         raise ValueError(f"patches_per_row = {patches_per_row}: must be a positive multiple of {vision.merge_unit}")
     _check_shard(shard_index, shard_count, batch_size)
     rows = batch_size * shard_count
-    ds = _records(source, seed, num_epochs).map(ProcessRecord(processor, max_patches=patches_per_row))
+    ds = _examples(source, ProcessRecord(processor, max_patches=patches_per_row), seed, num_epochs, cache)
     ds = ds.to_iter_dataset(read_options(prefetch, rows))
     if num_workers > 0:
         ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
@@ -253,7 +281,7 @@ def make_iterator(
 
     data_config: `path` (the TFDS dataset folder), `split`, `seq_len`, `image_size` (int or (H, W); 0 = native
       resolution, `min_pixels` / `max_pixels`), `num_workers`, `prefetch` (batches read ahead, `read_options`),
-      `shuffle_seed` (used unless `seed` is given);
+      `shuffle_seed` (used unless `seed` is given), `cache_examples` (each processed example kept in memory);
       `packing` (bool) with `patches_per_row` and `packing_bins` (0 = 4 x the global micro-batch) for packed batches.
     batch_size: per process (rows, when packing): each global batch is `batch_size x shard_count` rows, the same
       whatever the number of processes. Shards default to `grain.sharding.ShardByJaxProcess()`.
@@ -274,6 +302,7 @@ def make_iterator(
         seed=data_config.shuffle_seed if seed is None else seed,
         shard_index=shard_index,
         shard_count=shard_count,
+        cache=data_config.get("cache_examples", False),
     )
     if data_config.get("packing", False):
         ds = make_packed_dataset(

@@ -3,12 +3,16 @@
 Bad input ends in one line, `sp-jax COMMAND: error: MESSAGE`, and exit status 2: a `UserError` (sp_jax.errors) names
 the file, record, field or flag, and an OSError (a missing file, a folder without write permission) its path.
 `sp-jax --debug COMMAND ...` or `SP_JAX_DEBUG=1` shows the traceback instead. Warnings are printed as one line each.
+
+On glibc the command first re-runs itself once with `GLIBC_TUNABLES=glibc.malloc.hugetlb=1` (`huge_page_env`);
+`GLIBC_TUNABLES=glibc.malloc.hugetlb=0` opts out.
 """
 
 from __future__ import annotations
 
 import importlib
 import os
+import platform
 import sys
 import warnings
 
@@ -42,7 +46,26 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"sp-jax: warning: {message}", file=sys.stderr if file is None else file)
 
 
+HUGE_PAGES = "glibc.malloc.hugetlb"
+
+
+def huge_page_env(environ: dict[str, str]) -> dict[str, str] | None:
+    """`environ` with glibc's huge-page tunable added, or None when it already names one (set by the user, or by
+    this re-run).
+
+    Why: XLA:CPU allocates each execution's temporaries afresh, one block that glibc maps from the kernel, and every
+    step then page-faults each 4 KB page it touches (the demo's train step: 144k faults, ~20% of its CPU). With
+    transparent huge pages in `madvise` mode (the usual default), the tunable gives such blocks 2 MB pages: 38x fewer
+    faults (docs/performance.md). Accelerator runs are unaffected."""
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    if HUGE_PAGES in tunables:
+        return None
+    return {**environ, "GLIBC_TUNABLES": ":".join(filter(None, (tunables, f"{HUGE_PAGES}=1")))}
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None and platform.libc_ver()[0] == "glibc" and (env := huge_page_env(dict(os.environ))) is not None:
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)  # glibc reads tunables at start only
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("SP_JAX_DEBUG", "") not in ("", "0")
     while argv and argv[0] == "--debug":

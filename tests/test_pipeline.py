@@ -45,7 +45,7 @@ def processor():
     return proc.Processor(CONFIG, proc.ProcessorConfig(image_size=(32, 32), max_length=SEQ_LEN), tk.load_tokenizer())
 
 
-def _data_config(path, workers=0, prefetch=2):
+def _data_config(path, workers=0, prefetch=2, cache=False):
     return ml_collections.ConfigDict(
         dict(
             path=str(path),
@@ -56,6 +56,7 @@ def _data_config(path, workers=0, prefetch=2):
             shuffle_seed=7,
             num_workers=workers,
             prefetch=prefetch,
+            cache_examples=cache,
         )
     )
 
@@ -97,6 +98,27 @@ def test_read_ahead_is_bounded_by_data_prefetch(dataset_dir, processor, monkeypa
     next(it)
     time.sleep(1.0)  # room for the threads to run ahead (a slow machine only makes the count smaller)
     assert len(processed) <= (1 + prefetch) * BATCH, len(processed)
+
+
+def test_cached_examples_are_processed_once_and_give_the_same_batches(dataset_dir, processor, monkeypatch):
+    """`data.cache_examples`: three epochs process each record once, and the batches (reshuffled every epoch) and a
+    restored iterator's are those of the uncached pipeline."""
+    processed = []
+    process = pipeline.ProcessRecord.map
+    monkeypatch.setattr(pipeline.ProcessRecord, "map", lambda self, r: processed.append(r["id"]) or process(self, r))
+    epochs = 3 * N_RECORDS // BATCH
+    kwargs = dict(batch_size=BATCH, tokenizer=processor.tokenizer)
+    cached, _ = pipeline.make_iterator(_data_config(dataset_dir, prefetch=0, cache=True), CONFIG, **kwargs)
+    got = [next(cached) for _ in range(epochs)]
+    assert sorted(processed) == sorted(f"s{i}" for i in range(N_RECORDS))
+    fresh, _ = pipeline.make_iterator(_data_config(dataset_dir, prefetch=0), CONFIG, **kwargs)
+    for a, b in zip(got, [next(fresh) for _ in range(epochs)], strict=True):
+        _assert_batches_equal(a, b)
+    state = cached.get_state()
+    restored, _ = pipeline.make_iterator(_data_config(dataset_dir, cache=True), CONFIG, **kwargs)
+    restored.set_state(state)
+    for _ in range(3):
+        _assert_batches_equal(next(cached), next(restored))
 
 
 def test_restore_reproduces_the_next_batches_and_seed_fixes_the_order(dataset_dir, processor):
