@@ -234,6 +234,19 @@ def baseline_text(q: Query) -> str:
     return f"[(500, 500, {z})]"
 
 
+def resolution_bound(config: ml_collections.ConfigDict, queries: Sequence[Query]) -> dict[str, dict[str, float]]:
+    """Touchable Acc2D of `grounding.cell_oracle_answers` with cells of the model's patch and merged token (the bench
+    is rendered at the training size, so bench pixels are input pixels)."""
+
+    vision = model_config_from(config).vision
+    touchable = [q for q in queries if q.kind == "touchable"]
+    out = {}
+    for name, cell in (("patch", vision.patch_size), ("merged_token", vision.patch_size * vision.spatial_merge_size)):
+        scores = metrics_lib.score(touchable, grounding.cell_oracle_answers(touchable, cell))
+        out[name] = {"cell_px": cell, "acc2d": float(scores.metrics["touchable"]["overall"])}
+    return out
+
+
 def score_dir(queries: Sequence[Query], predictions_file: Path) -> metrics_lib.Scores:
     return metrics_lib.score(queries, bench_lib.load_predictions(predictions_file, queries))
 
@@ -425,6 +438,7 @@ def write_demo_report(
     scores: dict[str, metrics_lib.Scores],
     dependence: dict[str, dict[str, float]],
     probes: dict[str, dict[str, dict[str, float]]],
+    bound: dict[str, dict[str, float]],
     timings: dict[str, float],
     args: argparse.Namespace,
 ) -> dict[str, Any]:
@@ -471,6 +485,11 @@ def write_demo_report(
         "and after training:\n",
         *[f"- {n}: init {_probe_text(r['init'])}; trained {_probe_text(r['trained'])}" for n, r in probes.items()],
         "",
+        "Resolution bound: an oracle that sees the image only as the model's merged tokens "
+        f"({bound['merged_token']['cell_px']} px) and points at the centre of the one its target covers most scores "
+        f"touchable Acc2D {bound['merged_token']['acc2d']:.3f} on this bench (as patches of "
+        f"{bound['patch']['cell_px']} px: {bound['patch']['acc2d']:.3f}); above it, a model localises finer than its "
+        "tokens.\n",
         "## Learning curves\n",
         f"Held-out: {args.curve_queries} bench queries spread over the bench, every {config.train.eval_every} steps.\n",
         *[f"![{f}](figures/{f})\n" for f in plots],
@@ -486,6 +505,7 @@ def write_demo_report(
         "headline": heads,
         "image_dependence": dependence,
         "probe": probes,
+        "resolution_bound": bound,
         "timings_s": timings,
         "cpus": os.cpu_count(),
         "load_avg": load,
@@ -544,7 +564,8 @@ def main(argv: list[str]) -> int:
     scores["baseline"] = score_dir(queries, base_dir / "predictions.jsonl")
     report_lib.write_report(scores["baseline"], base_dir)
     timings["total"] = time.perf_counter() - start
-    out = write_demo_report(workdir, config, scores, dependence, probes, timings, args)
+    bound = resolution_bound(config, queries)
+    out = write_demo_report(workdir, config, scores, dependence, probes, bound, timings, args)
     print(f"report: {workdir / 'report.md'}")
     for n, hs in out["headline"].items():
         for label, h in hs.items():

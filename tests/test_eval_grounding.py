@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
+from PIL import Image
 
 from sp_jax import sharding
 from sp_jax.configs import mini
@@ -12,6 +13,7 @@ from sp_jax.configs.common import model_config_from
 from sp_jax.data_engine import cli as data_cli
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval import grounding
+from sp_jax.eval import metrics as metrics_lib
 from sp_jax.input_pipeline.processor import ProcessorConfig
 from sp_jax.models import model as model_lib
 
@@ -59,3 +61,27 @@ def test_gap_is_zero_for_a_blind_model_and_not_for_a_seeing_one(bench, model):
     assert seeing["gap"] != 0.0 and np.isfinite([seeing["own_ce"], seeing["other_ce"]]).all()
     assert seeing["tokens"] == blind["tokens"] > 0 and seeing["queries"] == len(bench)
     assert "gap +0.00000" in grounding.summary(blind)
+
+
+def test_cell_oracle_points_at_the_centre_of_the_best_covered_cell(tmp_path):
+    """Two 32x32 frames seen as 16-px cells: a target over a cell's centre is hit (at its depth there), one that fills
+    most of a cell away from its centre is missed, whatever finer cells would give."""
+    masks = {"hit": np.zeros((32, 32), bool), "miss": np.zeros((32, 32), bool)}
+    masks["hit"][22:27, 5:10] = True  # covers pixel (24, 8), the centre of cell (1, 0)
+    masks["miss"][16:23, 16:23] = True  # most of cell (1, 1), not its centre (24, 24)
+    depth = np.arange(32 * 32, dtype=np.uint16).reshape(32, 32) + 500
+    Image.new("RGB", (32, 32)).save(tmp_path / "rgb.png")
+    bench_lib.save_depth(tmp_path / "depth.png", depth)
+    records = []
+    for name, mask in masks.items():
+        bench_lib.save_mask(tmp_path / f"{name}.png", mask)
+        records.append(
+            {"id": name, "kind": "touchable", "category": "OAR", "image": "rgb.png", "image_size": [32, 32],
+             "mask": f"{name}.png", "depth_ref": "depth.png", "question": "q"}
+        )  # fmt: skip
+    queries = bench_lib.write_bench(tmp_path / "bench.jsonl", records)
+    answers = grounding.cell_oracle_answers(queries, 16)
+    # pixel (row 24, col 8) -> u = ceil(1000 * 8 / 32) = 250, v = 750; depth 24 * 32 + 8 + 500
+    assert answers["hit"] == f"[(250, 750, {24 * 32 + 8 + 500})]"
+    assert metrics_lib.score(queries, answers).metrics["touchable"]["overall"] == 0.5
+    assert metrics_lib.score(queries, grounding.cell_oracle_answers(queries, 4)).metrics["touchable"]["overall"] == 1.0

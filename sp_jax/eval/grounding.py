@@ -7,12 +7,14 @@ chunked cross-entropy), teacher-forced on the bench's reference answers, once wi
 once with those of a query from a different image. `HeldOut` builds those batches once and evaluates any parameters
 (the demo's learning curves every N steps).
 
-Two diagnostics say *why* a model does not read its image:
+Three diagnostics say *why* a model does not read its image, or reads it too coarsely:
 - `feature_rms`: the scale of the image / depth features where they enter the LM vs the text embeddings around them.
 - `location_probe`: whether each merged image token's place in the image (and, for depth, its depth) is linearly
   decodable from the tower's merged features, by ridge regression fitted on half the images, R² on the other half.
   The LM's rotary positions rotate queries and keys only, so an answer can copy a location from the image only if
   the features themselves carry it.
+- `cell_oracle_answers`: the touchable score of an oracle that resolves the image only to cells of a given size (a
+  merged image token's), the bound on Acc2D for a model that finds the right token and points at its centre.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from sp_jax import points
+from sp_jax.eval import bench as bench_lib
 from sp_jax.eval.bench import Query
 from sp_jax.eval.run import model_input
 from sp_jax.input_pipeline import processor as processor_lib
@@ -211,3 +215,29 @@ def location_probe(model_config: Any, params: Any, batches: Sequence[Batch]) -> 
         if key == "depth":
             out["depth_value"] = float(r2[2])
     return out
+
+
+def cell_oracle_answers(queries: Sequence[Query], cell: int) -> dict[str, str]:
+    """{query id: answer} of an oracle that sees each touchable query's image only as `cell` x `cell`-pixel cells: it
+    points at the centre pixel of the cell its target mask covers most, at that pixel's reference depth (no Z where
+    the reference has none). Air queries get no answer.
+
+    Scored by `metrics.score`, its Acc2D bounds a model whose image tokens each cover one cell (`patch_size x
+    spatial_merge_size` pixels of the model's input image) and that localises to the right token but no finer: a
+    target smaller than a cell, or off its centre, needs sub-token precision from the features. Exact for benches at
+    the model's input size with the "floor" pixel rule (the synthetic bench)."""
+    answers = {}
+    for q in queries:
+        if q.kind != "touchable":
+            continue
+        mask = bench_lib.load_mask(q)
+        h, w = mask.shape
+        rows, cols = -(-h // cell), -(-w // cell)
+        padded = np.zeros((rows * cell, cols * cell), bool)
+        padded[:h, :w] = mask
+        i, j = np.unravel_index(padded.reshape(rows, cell, cols, cell).sum((1, 3)).argmax(), (rows, cols))
+        row, col = min(int(i) * cell + cell // 2, h - 1), min(int(j) * cell + cell // 2, w - 1)
+        u, v = points.uv_of_pixel(col, row, w, h)
+        z = int(bench_lib.load_depth(q)[row, col]) if q.depth_ref is not None else 0
+        answers[q.id] = points.format_points([(int(u), int(v), z if z > 0 else None)])
+    return answers
