@@ -165,10 +165,15 @@ def _capture_activations(seen: dict):
     return nn.intercept_methods(interceptor)
 
 
-def _train_setup(config, mesh, batch: Batch):
+def _train_setup(config, mesh, batch: Batch, state: state_lib.TrainState | None = None):
+    """(compiled-on-call train step, state, stacked batch) on `mesh`: a fresh state, or a copy of `state` on the mesh
+    (through the host: `device_put` alone may share buffers that the other step's donation deletes)."""
     model = build_model(config)
     layout = state_lib.state_layout(model.init, mesh, OPTIM, STAGE2, total_steps=10)
-    state = state_lib.fresh_state(layout, state_lib.random_params(layout, model.init, 0))
+    if state is None:
+        state = state_lib.fresh_state(layout, state_lib.random_params(layout, model.init, 0))
+    else:
+        state = jax.device_put(jax.tree.map(np.asarray, state), layout.shardings)
     stacked = stack([batch])
     batch_sh = sharding.batch_shardings(stacked, mesh, stacked=True)
     step = st.make_train_step(model, layout, batch_sh, logits_chunk=8)
@@ -187,12 +192,13 @@ def test_train_step_activations_follow_the_rules_and_match_unsharded():
     batch = batch.replace(targets=targets, loss_mask=loss_mask)
 
     single = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
-    step, state, stacked = _train_setup(config, single, batch)
-    want_state, want = step(state, stacked)
+    one_step, one_state, one_stacked = _train_setup(config, single, batch)
+    mesh = sharding.make_mesh(data=1, fsdp=4, tensor=2)
+    # The same initial state, copied onto the mesh before the one-device step consumes it (donated): no second init.
+    step, state, stacked = _train_setup(config, mesh, batch, state=one_state)
+    want_state, want = one_step(one_state, one_stacked)
     want_params = jax.tree.map(np.asarray, want_state.params)
 
-    mesh = sharding.make_mesh(data=1, fsdp=4, tensor=2)
-    step, state, stacked = _train_setup(config, mesh, batch)
     seen: dict = {}
     with _capture_activations(seen):
         lowered = step.lower(state, stacked)

@@ -64,16 +64,19 @@ BF16_GRAD_RTOL, BF16_LOSS_RTOL = 0.05, 0.01
 
 
 def test_bf16_remat_scanned_gradients_match_float32(batch):
-    grads, losses = {}, {}
+    grads, losses, params = {}, {}, None
     for name, runtime in {
         "f32": dict(dtype="float32", remat_policy="none", scan_layers=False),
         "bf16": dict(dtype="bfloat16", remat_policy="full", scan_layers=True),
     }.items():
         c = mini.get_config()
         c.model.runtime.update(runtime)
-        model, layout, state = setup(c, common.STAGE2)
+        model = build_model(common.model_config_from(c))
+        layout = state_lib.state_layout(model.init, MESH, c.optim, common.STAGE2, 10)
+        # One initialisation for both (the runtime settings leave the parameter tree alone): the same weights.
+        params = state_lib.random_params(layout, model.init, 0) if params is None else params
         fn = jax.jit(st.accumulated_grads(model, layout.opt.trainable, chunk=c.train.logits_chunk))
-        g, m = fn(state.params, batch)
+        g, m = fn(params, batch)
         grads[name], losses[name] = jax.tree.map(np.asarray, g), float(m["loss"])
     assert losses["bf16"] == pytest.approx(losses["f32"], rel=BF16_LOSS_RTOL)
     assert losses["bf16"] != losses["f32"]  # bf16 really ran
