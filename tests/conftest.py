@@ -34,6 +34,7 @@ LONGEST_FIRST = (
     "test_packing.py",
     "test_trainer.py",
     "test_bench_smoke.py",
+    "test_vocab_rows.py",
     "test_spatialpoint_training.py",
     "test_pipeline.py",
     "test_checkpoint.py",

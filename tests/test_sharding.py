@@ -7,6 +7,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 import pytest
+from helpers import jit_fast_compile
 from hf_reference import tiny_config
 from jax.sharding import PartitionSpec
 from paths import REFERENCE_4B, needs_reference_4b
@@ -108,7 +109,7 @@ def test_sharded_forward_with_activation_constraints_equals_unsharded():
     single-device, and the constraints are in the traced program."""
     config = tiny_config(tie_word_embeddings=False)
     model = SpatialPointModel(config)
-    boxed = jax.jit(lambda key: init_params(config, key))(jax.random.key(0))  # jitted: eager init is slow
+    boxed = jit_fast_compile(lambda key: init_params(config, key))(jax.random.key(0))  # jitted: eager init is slow
     params = sharding.unbox(boxed)
     batch = _text_batch()
     mesh = sharding.make_mesh(data=2, fsdp=2, tensor=2)
@@ -117,8 +118,8 @@ def test_sharded_forward_with_activation_constraints_equals_unsharded():
         with sharding.logical_rules(mesh):
             return model.apply({"params": p}, model.apply({"params": p}, x), method="logits")
 
-    want = np.asarray(jax.jit(forward)(params, batch))
-    sharded = jax.jit(lambda p, x: forward(p, x, mesh))
+    want = np.asarray(jit_fast_compile(forward)(params, batch))
+    sharded = jit_fast_compile(lambda p, x: forward(p, x, mesh))
     args = jax.device_put(params, sharding.param_shardings(boxed, mesh)), sharding.shard_batch(batch, mesh)
     assert "sharding_constraint" in sharded.lower(*args).as_text()
     got = sharded(*args)

@@ -8,7 +8,7 @@ test_trainer.py runs the whole two-stage recipe on this model (slow); test_train
 import jax
 import numpy as np
 import pytest
-from helpers import mini_batch
+from helpers import jit_fast_compile, mini_batch
 
 from sp_jax import sharding
 from sp_jax.configs import common, mini
@@ -75,7 +75,7 @@ def test_bf16_remat_scanned_gradients_match_float32(batch):
         layout = state_lib.state_layout(model.init, MESH, c.optim, common.STAGE2, 10)
         # One initialisation for both (the runtime settings leave the parameter tree alone): the same weights.
         params = state_lib.random_params(layout, model.init, 0) if params is None else params
-        fn = jax.jit(st.accumulated_grads(model, layout.opt.trainable, chunk=c.train.logits_chunk))
+        fn = jit_fast_compile(st.accumulated_grads(model, layout.opt.trainable, chunk=c.train.logits_chunk))
         g, m = fn(params, batch)
         grads[name], losses[name] = jax.tree.map(np.asarray, g), float(m["loss"])
     assert losses["bf16"] == pytest.approx(losses["f32"], rel=BF16_LOSS_RTOL)
