@@ -119,6 +119,10 @@ def main(argv: list[str] | None = None) -> None:
                 eos_ids=(-1,),
                 pad_id=0,
                 sampling=gen.SamplingConfig(),
+                # The same static arguments as `Model.generate` passes (its mesh, no log-probs): the same compiled
+                # program, looked up, not compiled a second time.
+                mesh=model.sampler.mesh,
+                log_probs=False,
             )
             jax.block_until_ready(toks)
             assert int(n) == NEW_TOKENS

@@ -5,6 +5,10 @@ mesh and remat policy. Prints one JSON object.
     python bench/scale.py --meshes fsdp8 --remat full       # one cell
     python bench/scale.py --tiny                            # the bench's tiny config (smoke test)
 
+`--tiny` compiles at XLA's backend optimisation level 0 (no LLVM optimisation of the generated code: about half the
+compile time of the tiny step; XLA's memory analysis was the same to the byte): a smoke test of the table, not a
+compile time.
+
 The model is `configs/spatialpoint_4b.py` (Qwen3-VL-4B-Instruct from ../shared/reference/qwen3vl_4b_instruct + the
 dual depth tower, bf16 compute, f32 master weights, scan over layers) and its batch: `train.batch_size` rows in
 `grad_accum` micro-batches. Packed (the config's default): rows of `seq_len` tokens and `patches_per_row` patches per
@@ -90,7 +94,9 @@ def abstract_batch(cfg, accum: int, micro: int, seq_len: int, patch_slots: tuple
     )
 
 
-def compiled_step(cfg, optim_cfg, mesh_sizes: dict, batch, logits_chunk: int) -> dict:
+def compiled_step(
+    cfg, optim_cfg, mesh_sizes: dict, batch, logits_chunk: int, compiler_options: dict | None = None
+) -> dict:
     """Lower + compile the train step on the abstract state and batch; XLA's per-device memory and cost."""
     import jax  # noqa: PLC0415
     from jax.sharding import NamedSharding  # noqa: PLC0415
@@ -108,7 +114,8 @@ def compiled_step(cfg, optim_cfg, mesh_sizes: dict, batch, logits_chunk: int) ->
     step = make_train_step(model, layout, batch_sh, logits_chunk)
     with_sh = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
     t0 = time.perf_counter()
-    compiled = step.lower(layout.target, jax.tree.map(with_sh, batch, batch_sh)).compile()
+    lowered = step.lower(layout.target, jax.tree.map(with_sh, batch, batch_sh))
+    compiled = lowered.compile(compiler_options=compiler_options)
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     cost = compiled.cost_analysis()
@@ -159,6 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     if jax.device_count() < 8:
         raise SystemExit(f"needs 8 devices, got {jax.device_count()} (XLA_FLAGS was set after jax was imported?)")
     c = spatialpoint_4b.get_config()
+    compiler_options = {"xla_backend_optimization_level": 0} if args.tiny else None
     if args.tiny:
         cfg = common.baseline_config(tiny=True).replace(runtime={"dtype": "bfloat16"})
         accum, micro, seq_len, answer = 1, 8, 32, 8
@@ -220,7 +228,9 @@ def main(argv: list[str] | None = None) -> None:
             result["cells"][f"{mesh_name}/{policy}"] = {
                 "mesh": MESHES[mesh_name],
                 "remat": policy,
-                **compiled_step(cell_cfg, dict(c.optim), MESHES[mesh_name], batch, c.train.logits_chunk),
+                **compiled_step(
+                    cell_cfg, dict(c.optim), MESHES[mesh_name], batch, c.train.logits_chunk, compiler_options
+                ),
             }
     run.finish(result)
 

@@ -3,7 +3,7 @@
 object.
 
     python bench/train_step.py            # small baseline (docs/performance.md): B=4, 224x224, T=113, 21 answer tokens
-    python bench/train_step.py --tiny --allow-busy   # microscopic smoke run (seconds)
+    python bench/train_step.py --tiny --allow-busy   # microscopic smoke run (seconds; its step at XLA level 0)
 
 Refuses to run when the 1-minute load at start is above 1 (`--allow-busy` runs anyway and flags the JSON busy).
 
@@ -115,6 +115,10 @@ def main(argv: list[str] | None = None) -> None:
     stacked_sh = sharding.batch_shardings(stacked, mesh, stacked=True)
     step_fn = make_train_step(model, layout, stacked_sh, chunk)
     device_batch = jax.device_put(stacked, stacked_sh)
+    if tiny:
+        # The smoke run compiles the same step at XLA's backend optimisation level 0 (no LLVM optimisation of the
+        # generated code): faster to compile, slower to run, and nothing --tiny times is a measurement.
+        step_fn = step_fn.lower(state, device_batch).compile({"xla_backend_optimization_level": 0})
 
     holder = {"state": state, "metrics": None}
 
