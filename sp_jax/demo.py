@@ -162,7 +162,7 @@ def probe_of(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Pa
     # one query per bench image: the probe reads images only
     images = list({q.image: q for q in queries}.values())
     batches = [own for own, _ in grounding.paired_batches(model_config, images, processor_config(config))]
-    init = jax.jit(lambda r: sharding.unbox(model_lib.init_params(model_config, r)))(jax.random.key(config.train.seed))
+    init = sharding.init_program(lambda r: model_lib.init_params(model_config, r))(jax.random.key(config.train.seed))
     result = {
         "init": grounding.location_probe(model_config, init, batches),
         "trained": grounding.location_probe(model_config, params, batches),

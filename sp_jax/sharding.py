@@ -19,7 +19,7 @@ config, and `replicated_fraction` reports what that costs.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -177,6 +177,19 @@ def param_shardings(abstract: Any, mesh: Mesh, rules: Sequence[tuple[str, MeshAx
 def unbox(tree: Any) -> Any:
     """Drop the logical-axis boxes: the plain nested dict of arrays (or ShapeDtypeStructs)."""
     return nn.meta.unbox(tree)
+
+
+# XLA:CPU generates code at LLVM level 3 by default. A random init runs once, and at level 2 the mini model's init
+# compiles in half the time (18.2 -> 8.7 s, the demo's 17.5 -> 7.5 s) with the same run time and the same parameters
+# bit for bit (docs/performance.md). Other backends keep their defaults (not measured).
+INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 2}
+
+
+def init_program(init: Callable[[jax.Array], Any], out_shardings: Any = None) -> Callable[[jax.Array], Any]:
+    """`rng -> unbox(init(rng))` jitted for a single run (`INIT_COMPILER_OPTIONS` on CPU), each leaf created straight
+    in `out_shardings` when given."""
+    options = INIT_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
+    return jax.jit(lambda rng: unbox(init(rng)), out_shardings=out_shardings, compiler_options=options)
 
 
 def replicated_fraction(abstract: Any, shardings: Any) -> float:

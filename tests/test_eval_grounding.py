@@ -31,7 +31,7 @@ def bench(tmp_path_factory):
 @pytest.fixture(scope="module")
 def model():
     cfg = model_config_from(mini.get_config())
-    params = jax.jit(lambda r: sharding.unbox(model_lib.init_params(cfg, r)))(jax.random.key(0))
+    params = sharding.init_program(lambda r: model_lib.init_params(cfg, r))(jax.random.key(0))
     return cfg, jax.tree.map(np.asarray, params)
 
 

@@ -37,6 +37,21 @@ def test_make_mesh():
         sharding.make_mesh(data=-1, fsdp=-1)
 
 
+def test_init_program_compiles_for_one_run_and_gives_the_default_levels_values():
+    def init(rng):
+        a, b = jax.random.split(rng)
+        boxed = nn.with_logical_partitioning(nn.initializers.truncated_normal(0.02), ("embed", "mlp"))
+        return {"w": boxed(a, (64, 48)), "b": jax.random.uniform(b, (48,))}
+
+    program = sharding.init_program(init)
+    rng = jax.random.key(7)
+    # The options reach XLA (a private field of the lowering: no public accessor); only compile time can tell
+    # otherwise, and tests never time.
+    assert dict(program.lower(rng)._lowering._compiler_options_kvs) == sharding.INIT_COMPILER_OPTIONS
+    got, want = program(rng), jax.jit(lambda r: sharding.unbox(init(r)))(rng)
+    assert jax.tree.map(lambda x, y: np.array_equal(x, y), got, want) == {"w": True, "b": True}  # bit for bit
+
+
 def test_rules_fall_back_when_a_dimension_does_not_divide():
     mesh = sharding.make_mesh(data=1, fsdp=4, tensor=2)
     spec = lambda names, shape: sharding.logical_to_spec(names, shape, mesh)

@@ -102,4 +102,4 @@ def fresh_state(layout: StateLayout, params: Any) -> TrainState:
 
 def random_params(layout: StateLayout, init: Callable[[jax.Array], Any], seed: int) -> Any:
     """`init(key(seed))` unboxed, each leaf created straight in its shards."""
-    return jax.jit(lambda rng: sharding.unbox(init(rng)), out_shardings=layout.param_shardings)(jax.random.key(seed))
+    return sharding.init_program(init, layout.param_shardings)(jax.random.key(seed))
