@@ -64,6 +64,7 @@ def machine_info() -> dict[str, Any]:
         "jax_devices": jax.device_count(),
         "device_kind": jax.devices()[0].device_kind,
         "python": platform.python_version(),
+        "glibc_tunables": os.environ.get("GLIBC_TUNABLES"),
     }
     try:
         import torch  # noqa: PLC0415

@@ -30,6 +30,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
+from sp_jax import cli  # noqa: E402
+
 NEW_TOKENS = 32
 
 
@@ -203,4 +205,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    cli.rerun_with_huge_pages()  # as `sp-jax` runs: both frameworks share this process and its allocator
     main()

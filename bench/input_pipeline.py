@@ -28,6 +28,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
+from sp_jax import cli  # noqa: E402
+
 
 def pipeline_rate(config, model_cfg, workers: int, batches: int) -> dict[str, float]:
     from sp_jax.input_pipeline import pipeline  # noqa: PLC0415
@@ -128,4 +130,5 @@ def run(args: argparse.Namespace) -> dict:
 
 
 if __name__ == "__main__":
+    cli.rerun_with_huge_pages()  # as `sp-jax` runs: both frameworks share this process and its allocator
     main()

@@ -39,6 +39,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402
 import numpy as np  # noqa: E402
 
+from sp_jax import cli  # noqa: E402
+
 SYNTHETIC_SIZES = ((480, 640), (640, 480), (720, 1280))  # (H, W): 640x480, 480x640, 1280x720 frames
 RGBD = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "data", "rgbd")
 
@@ -198,4 +200,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    cli.rerun_with_huge_pages()  # as `sp-jax` runs: both frameworks share this process and its allocator
     main()

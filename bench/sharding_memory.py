@@ -30,6 +30,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
+from sp_jax import cli  # noqa: E402
+
 # ../shared beside the repository (read-only reference files; never copied into the repo).
 FOUR_B_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../shared/reference/qwen3vl_4b_instruct")
 
@@ -185,4 +187,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    cli.rerun_with_huge_pages()  # as `sp-jax` runs: both frameworks share this process and its allocator
     main()

@@ -36,6 +36,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
 
+from sp_jax import cli  # noqa: E402
+
 
 def flops_per_sample(config, seq_len: int, head_positions: float, patches: int) -> dict[str, float]:
     from sp_jax.train import metrics  # noqa: PLC0415  (jax only after the arguments are parsed)
@@ -231,4 +233,5 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
+    cli.rerun_with_huge_pages()  # as `sp-jax` runs: both frameworks share this process and its allocator
     main()

@@ -63,9 +63,16 @@ def huge_page_env(environ: dict[str, str]) -> dict[str, str] | None:
     return {**environ, "GLIBC_TUNABLES": ":".join(filter(None, (tunables, f"{HUGE_PAGES}=1")))}
 
 
+def rerun_with_huge_pages() -> None:
+    """Replace this process by the same command with `huge_page_env`'s tunable (glibc reads tunables at start only);
+    nothing when it is set already or the C library is not glibc. For process entry points (`sp-jax`, bench/)."""
+    if platform.libc_ver()[0] == "glibc" and (env := huge_page_env(dict(os.environ))) is not None:
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)
+
+
 def main(argv: list[str] | None = None) -> int:
-    if argv is None and platform.libc_ver()[0] == "glibc" and (env := huge_page_env(dict(os.environ))) is not None:
-        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)  # glibc reads tunables at start only
+    if argv is None:
+        rerun_with_huge_pages()
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("SP_JAX_DEBUG", "") not in ("", "0")
     while argv and argv[0] == "--debug":

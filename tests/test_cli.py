@@ -4,6 +4,7 @@ import os
 import platform
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -38,3 +39,21 @@ def test_the_command_reruns_itself_once_with_huge_pages():
     assert out.stdout.strip().endswith("tunables: glibc.malloc.hugetlb=1")
     opted_out = _run_help("glibc.malloc.hugetlb=0")
     assert opted_out.stdout.strip().endswith("tunables: glibc.malloc.hugetlb=0")
+
+
+BENCHES = sorted(p.name for p in (Path(__file__).resolve().parents[1] / "bench").glob("*.py") if p.name != "common.py")
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="the tunable is glibc's")
+@pytest.mark.parametrize("script", BENCHES)
+def test_every_bench_script_reruns_itself_with_huge_pages(script):
+    # As a script (`python bench/X.py --help`), printing at exit the tunables the last process ran with.
+    path = Path(__file__).resolve().parents[1] / "bench" / script
+    code = (
+        "import atexit, os, runpy, sys; atexit.register(lambda: print('tunables:', os.environ.get('GLIBC_TUNABLES')));"
+        f" sys.argv = [{str(path)!r}, '--help']; runpy.run_path({str(path)!r}, run_name='__main__')"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.count("usage:") == 1 and out.stdout.strip().endswith("tunables: glibc.malloc.hugetlb=1")
