@@ -27,11 +27,15 @@ from sp_jax.models.batch import Batch, stack
 VOCAB, PATCH, WIDTH = 151936, 1536, 8  # the Qwen vocabulary (real token ids), mini's patch length, a tiny width
 
 
+# XLA backend optimisation level 0 (no LLVM optimisation of the generated code): programs that run once or twice on
+# tiny inputs compile a third to two thirds faster on XLA:CPU and run ~1.9x slower (docs/testing.md). Not for what
+# trains many steps or must match production's last bits. `lowered.compile(FAST_COMPILE)` for production's jits.
+FAST_COMPILE = {"xla_backend_optimization_level": 0}
+
+
 def jit_fast_compile(fn: Callable, **jit_kwargs: Any) -> Callable:
-    """`jax.jit` at XLA backend optimisation level 0 (no LLVM optimisation of the generated code): a test's own
-    programs that run once or twice on tiny inputs compile a third to two thirds faster on XLA:CPU and run ~1.9x
-    slower (docs/testing.md). Not for what trains many steps or must match production's last bits."""
-    return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 0}, **jit_kwargs)
+    """`jax.jit` at `FAST_COMPILE`: for a test's own compile-bound programs."""
+    return jax.jit(fn, compiler_options=FAST_COMPILE, **jit_kwargs)
 
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str]:

@@ -8,7 +8,7 @@ test_trainer.py runs the whole two-stage recipe on this model (slow); test_train
 import jax
 import numpy as np
 import pytest
-from helpers import jit_fast_compile, mini_batch
+from helpers import FAST_COMPILE, jit_fast_compile, mini_batch
 
 from sp_jax import sharding
 from sp_jax.configs import common, mini
@@ -46,7 +46,7 @@ def test_stage1_trains_only_its_tower(batch, variant, tower):
     assert ("depth_visual/patch_embed/kernel" in before) == (variant is None)
     bsh = sharding.batch_shardings(batch, MESH, stacked=True)
     step = st.make_train_step(model, layout, bsh, c.train.logits_chunk)
-    state, metrics = step(state, batch)
+    state, metrics = step.lower(state, batch).compile(FAST_COMPILE)(state, batch)  # one step: compile-bound
     after = flat(state.params)
     assert metrics["tokens"] > 0 and np.isfinite(metrics["loss"])
     moved = {k for k in before if not np.array_equal(before[k], after[k])}
