@@ -7,7 +7,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 import pytest
-from helpers import FAST_COMPILE, jit_fast_compile
+from helpers import jit_fast_compile
 from hf_reference import tiny_config
 from jax.sharding import PartitionSpec
 from paths import REFERENCE_4B, needs_reference_4b
@@ -212,13 +212,13 @@ def test_train_step_activations_follow_the_rules_and_match_unsharded():
     mesh = sharding.make_mesh(data=1, fsdp=4, tensor=2)
     # The same initial state, copied onto the mesh before the one-device step consumes it (donated): no second init.
     step, state, stacked = _train_setup(config, mesh, batch, state=one_state)
-    want_state, want = one_step.lower(one_state, one_stacked).compile(FAST_COMPILE)(one_state, one_stacked)
+    want_state, want = one_step(one_state, one_stacked)
     want_params = jax.tree.map(np.asarray, want_state.params)
 
     seen: dict = {}
     with _capture_activations(seen):
         lowered = step.lower(state, stacked)
-        sharded_step = lowered.compile(FAST_COMPILE)  # one compile of the sharded step, run below too
+        sharded_step = lowered.compile()  # run below too: one compile of the sharded step (the probes are compile-only)
     text = lowered.as_text()
     compiled = {}
     for name, logical in NAMED_ACTIVATIONS.items():
