@@ -19,6 +19,7 @@ config, and `replicated_fraction` reports what that costs.
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -186,9 +187,10 @@ INIT_COMPILER_OPTIONS = {"xla_backend_optimization_level": 2}
 
 
 def init_program(init: Callable[[jax.Array], Any], out_shardings: Any = None) -> Callable[[jax.Array], Any]:
-    """`rng -> unbox(init(rng))` jitted for a single run (`INIT_COMPILER_OPTIONS` on CPU), each leaf created straight
-    in `out_shardings` when given."""
-    options = INIT_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
+    """`rng -> unbox(init(rng))` jitted for a single run (`INIT_COMPILER_OPTIONS` on CPU, unless `XLA_FLAGS` sets a
+    level of its own), each leaf created straight in `out_shardings` when given."""
+    own_level = "xla_backend_optimization_level" in os.environ.get("XLA_FLAGS", "")
+    options = INIT_COMPILER_OPTIONS if jax.default_backend() == "cpu" and not own_level else None
     return jax.jit(lambda rng: unbox(init(rng)), out_shardings=out_shardings, compiler_options=options)
 
 

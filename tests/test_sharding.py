@@ -37,7 +37,7 @@ def test_make_mesh():
         sharding.make_mesh(data=-1, fsdp=-1)
 
 
-def test_init_program_compiles_for_one_run_and_gives_the_default_levels_values():
+def test_init_program_compiles_for_one_run_and_gives_the_default_levels_values(monkeypatch):
     def init(rng):
         a, b = jax.random.split(rng)
         boxed = nn.with_logical_partitioning(nn.initializers.truncated_normal(0.02), ("embed", "mlp"))
@@ -50,6 +50,8 @@ def test_init_program_compiles_for_one_run_and_gives_the_default_levels_values()
     assert dict(program.lower(rng)._lowering._compiler_options_kvs) == sharding.INIT_COMPILER_OPTIONS
     got, want = program(rng), jax.jit(lambda r: sharding.unbox(init(r)))(rng)
     assert jax.tree.map(lambda x, y: np.array_equal(x, y), got, want) == {"w": True, "b": True}  # bit for bit
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")  # the user's own level is kept
+    assert dict(sharding.init_program(init).lower(rng)._lowering._compiler_options_kvs) == {}
 
 
 def test_rules_fall_back_when_a_dimension_does_not_divide():
