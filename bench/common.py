@@ -27,6 +27,9 @@ from typing import Any
 import numpy as np
 
 TORCH_THREADS = 2
+# `--tiny` smoke runs compile their step at XLA's backend optimisation level 0 (no LLVM optimisation of the generated
+# code): about half the compile time; nothing a tiny run times is a measurement.
+TINY_COMPILER_OPTIONS = {"xla_backend_optimization_level": 0}
 
 # Qwen chat-template ids (4B tokenizer).
 IM_START, IM_END, NEWLINE, USER, ASSISTANT = 151644, 151645, 198, 872, 77091

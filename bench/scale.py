@@ -168,7 +168,7 @@ def main(argv: list[str] | None = None) -> None:
     if jax.device_count() < 8:
         raise SystemExit(f"needs 8 devices, got {jax.device_count()} (XLA_FLAGS was set after jax was imported?)")
     c = spatialpoint_4b.get_config()
-    compiler_options = {"xla_backend_optimization_level": 0} if args.tiny else None
+    compiler_options = common.TINY_COMPILER_OPTIONS if args.tiny else None
     if args.tiny:
         cfg = common.baseline_config(tiny=True).replace(runtime={"dtype": "bfloat16"})
         accum, micro, seq_len, answer = 1, 8, 32, 8

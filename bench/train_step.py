@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> None:
     if tiny:
         # The smoke run compiles the same step at XLA's backend optimisation level 0 (no LLVM optimisation of the
         # generated code): faster to compile, slower to run, and nothing --tiny times is a measurement.
-        step_fn = step_fn.lower(state, device_batch).compile({"xla_backend_optimization_level": 0})
+        step_fn = step_fn.lower(state, device_batch).compile(common.TINY_COMPILER_OPTIONS)
 
     holder = {"state": state, "metrics": None}
 
