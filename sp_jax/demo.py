@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import functools
 import importlib.util
 import json
 import math
@@ -137,13 +138,18 @@ def curves_hook(config: ml_collections.ConfigDict, queries: Sequence[Query]) -> 
     """A trainer hook: on `queries` (held out), the teacher-forced answer loss and token
     accuracy with their own images, the loss with another scene's (image dependence), and the rms of the image /
     depth features entering the LM vs the text embeddings (`sp_jax.eval.grounding`), as `heldout/...` and
-    `features/...` metrics. The batches are built once; each call is forward passes only."""
+    `features/...` metrics. The batches are built at the first call (a finished stage that is only reused never
+    calls it), then each call is forward passes only."""
 
     model_config = model_config_from(config)
-    pairs = grounding.paired_batches(model_config, queries, processor_config(config))
-    held_out = grounding.HeldOut(model_config, pairs, config.train.logits_chunk)
+
+    @functools.cache
+    def batches() -> tuple[list, grounding.HeldOut]:
+        pairs = grounding.paired_batches(model_config, queries, processor_config(config))
+        return pairs, grounding.HeldOut(model_config, pairs, config.train.logits_chunk)
 
     def hook(step: int, state: Any) -> dict[str, float]:
+        pairs, held_out = batches()
         out = {f"heldout/{k}": v for k, v in held_out(state.params).items() if k != "tokens"}
         rms = grounding.feature_rms(model_config, state.params, pairs[0][0])
         return out | {f"features/{k}": v for k, v in rms.items()}

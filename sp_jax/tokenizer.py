@@ -10,6 +10,7 @@ are then added as special tokens at ids 151669–151671, inside Qwen's padded 15
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import json
 import shutil
@@ -55,8 +56,18 @@ def load_tokenizer(path: str | Path | None = None) -> PreTrainedTokenizerBase:
 
     A folder that already has the depth tokens (an sp-jax export) loads unchanged; the ids are asserted either way.
     The Qwen3-VL template replaces the folder's only when the folder has no vision-aware one (a text-only Qwen3).
-    """
-    path = Path(path) if path is not None else default_tokenizer_dir()
+    Without `path` the packaged default is loaded once per process and shared (a load takes about 2 s, and the
+    trainer's, the held-out curves' and the data engine's processors all want it): treat it as read-only
+    (`copy.deepcopy` it to change it). A folder is read again at every call (its files may change)."""
+    return _default_tokenizer() if path is None else _load(Path(path))
+
+
+@functools.cache
+def _default_tokenizer() -> PreTrainedTokenizerBase:
+    return _load(default_tokenizer_dir())
+
+
+def _load(path: Path) -> PreTrainedTokenizerBase:
     if not path.is_dir():
         raise FileNotFoundError(f"tokenizer: {path} is not a folder")
     # Imported here: `AutoTokenizer` pulls in torch, which grain workers (they unpickle a ready tokenizer) never need.

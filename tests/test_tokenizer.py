@@ -60,6 +60,16 @@ def test_save_and_reload(tok, tmp_path):
     assert again(sample).input_ids == tok(sample).input_ids
 
 
+def test_the_default_loads_once_per_process_and_a_folder_at_every_call(tok, tmp_path):
+    assert tk.load_tokenizer() is tok  # the module fixture's: one shared default
+    tk.save_tokenizer_files(tmp_path, tok)
+    first = tk.load_tokenizer(tmp_path)
+    config = tmp_path / "tokenizer_config.json"
+    config.write_text(json.dumps(json.loads(config.read_text()) | {"model_max_length": 77}))
+    again = tk.load_tokenizer(tmp_path)
+    assert again is not first and (first.model_max_length, again.model_max_length) == (tk.MODEL_MAX_LENGTH, 77)
+
+
 def test_packaged_assets_are_the_4b_files():
     if not REFERENCE.is_dir():
         pytest.skip(f"{REFERENCE} absent")
