@@ -1,4 +1,10 @@
-"""Shared test setup: 8 simulated CPU devices (set before jax is imported) and the matmul precision policy.
+"""Shared test setup: 8 simulated CPU devices and XLA backend level 0 (set before jax is imported), and the matmul
+precision policy.
+
+Level 0 (docs/testing.md "Suite time"): XLA:CPU compiles without LLVM optimisation of the generated code. Most of the
+suite's time is compiling the mini model's programs, which run once or a few times on tiny inputs; level 0 compiles
+them faster and runs them slower, for about a fifth less suite time. XLA's semantics do not change with the level,
+only last bits; a test that compares with programs compiled at XLA's default passes `helpers.XLA_DEFAULT_LEVEL`.
 
 Precision (docs/testing.md): tests run at the backend's default matmul precision, as production does (sp-jax never
 sets `jax_default_matmul_precision`). Tests marked `highest_precision` (module-wide in the parity modules: they compare
@@ -12,7 +18,7 @@ Time (docs/testing.md): the files that take longest are collected first, so that
 
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402

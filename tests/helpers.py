@@ -3,17 +3,12 @@
 `run_cli(argv, capsys)` runs `sp-jax ARGV` as the console script would (argparse's usage errors included) and returns
 its exit status and stderr. `tiny_lm()` is a `ModelFns` that compiles in about a second: an embedding plus one RGB
 patch feature, so the trainer runs on real batches without the cost of the real model. `mini_batch()` is one real
-batch of the SpatialPoint mini model (configs/mini.py). `jit_fast_compile(fn)` is `jax.jit` at XLA's backend
-optimisation level 0, for a test's own compile-bound programs.
+batch of the SpatialPoint mini model (configs/mini.py).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -27,15 +22,9 @@ from sp_jax.models.batch import Batch, stack
 VOCAB, PATCH, WIDTH = 151936, 1536, 8  # the Qwen vocabulary (real token ids), mini's patch length, a tiny width
 
 
-# XLA backend optimisation level 0 (no LLVM optimisation of the generated code): programs that run once or twice on
-# tiny inputs compile a third to two thirds faster on XLA:CPU and run ~1.9x slower (docs/testing.md). Not for what
-# trains many steps or must match production's last bits. `lowered.compile(FAST_COMPILE)` for production's jits.
-FAST_COMPILE = {"xla_backend_optimization_level": 0}
-
-
-def jit_fast_compile(fn: Callable, **jit_kwargs: Any) -> Callable:
-    """`jax.jit` at `FAST_COMPILE`: for a test's own compile-bound programs."""
-    return jax.jit(fn, compiler_options=FAST_COMPILE, **jit_kwargs)
+# XLA:CPU's own backend optimisation level (`XLA_FLAGS=--help`), which the suite lowers to 0 (tests/conftest.py): for
+# a program that a test compares with what XLA compiles by default.
+XLA_DEFAULT_LEVEL = {"xla_backend_optimization_level": 3}
 
 
 def run_cli(argv: list[str], capsys) -> tuple[int, str]:

@@ -5,7 +5,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import jit_fast_compile
 
 from sp_jax.models import block_attention, layers
 
@@ -42,9 +41,9 @@ def test_equals_dense_masked_attention_and_its_gradients(qkv, causal, block):
     seg = segments()
     sparse = lambda q, k, v: block_attention.segment_attention(q, k, v, seg, causal=causal, block=block)
     reference = lambda q, k, v: dense(q, k, v, seg, causal)
-    np.testing.assert_allclose(jit_fast_compile(sparse)(q, k, v), reference(q, k, v), atol=2e-6)
+    np.testing.assert_allclose(jax.jit(sparse)(q, k, v), reference(q, k, v), atol=2e-6)
     loss = lambda f: lambda q, k, v: jnp.sum(f(q, k, v) * w)
-    got = jit_fast_compile(jax.grad(loss(sparse), argnums=(0, 1, 2)))(q, k, v)
+    got = jax.jit(jax.grad(loss(sparse), argnums=(0, 1, 2)))(q, k, v)
     want = jax.grad(loss(reference), argnums=(0, 1, 2))(q, k, v)
     for g, r in zip(got, want, strict=True):
         np.testing.assert_allclose(g, r, atol=2e-6 * float(jnp.abs(r).max()))

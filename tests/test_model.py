@@ -8,7 +8,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
-from helpers import jit_fast_compile
 from hf_reference import hf_vision_to_params, tiny_config, tiny_hf_model
 from paths import REFERENCE_4B, needs_reference_4b
 from test_text import hf_language_model_to_params
@@ -88,7 +87,7 @@ def make_inputs(samples, config, pad_patches_to=None, pad_side="left", seed=0):
 def forward_logits(config, params, batch):
     model = SpatialPointModel(config)
 
-    @jit_fast_compile
+    @jax.jit
     def fwd(params, batch):
         hidden = model.apply({"params": params}, batch)
         return model.apply({"params": params}, hidden, method="logits")
@@ -173,8 +172,8 @@ def test_prefill_and_decode_steps_equal_the_full_forward(references):
         positions=batch.positions[:, :, :-new],
     )
     model = SpatialPointModel(config)
-    prefill = jit_fast_compile(lambda p, b, c: model.apply({"params": p}, b, c, method="prefill"))
-    step = jit_fast_compile(lambda p, t, pos, c: model.apply({"params": p}, t, pos, c, method="decode_step"))
+    prefill = jax.jit(lambda p, b, c: model.apply({"params": p}, b, c, method="prefill"))
+    step = jax.jit(lambda p, t, pos, c: model.apply({"params": p}, t, pos, c, method="decode_step"))
     cache = KVCache.init(config, batch_size=2, max_length=batch.input_ids.shape[1] + 4)
     last, cache = prefill(params, prompt, cache)
     got = [np.asarray(last)]

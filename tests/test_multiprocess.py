@@ -144,7 +144,7 @@ def _launch(workdir: Path, data_path: str, processes: int) -> list[subprocess.Po
     args += ["--config.train.ckpt_every=3", "--config.train.log_every=1"]
     base = dict(
         os.environ,
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={8 // processes}",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={8 // processes} --xla_backend_optimization_level=0",
         JAX_PLATFORMS="cpu",
         # the relaunched job reuses the first launch's compiled programs (minutes each on a busy 2-core machine)
         JAX_COMPILATION_CACHE_DIR=str(workdir.parent / f"jax_cache_{processes}"),

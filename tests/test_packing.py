@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import jit_fast_compile, tiny_lm
+from helpers import tiny_lm
 from jax.sharding import NamedSharding, PartitionSpec
 
 from sp_jax import sharding
@@ -137,7 +137,7 @@ stack = batch_lib.stack
 
 def per_sample_ce(module, params, batch, segments):
     """{key: summed answer cross-entropy} of each (row, segment) in `segments` ({key: (row, segment)})."""
-    hidden = np.asarray(jit_fast_compile(lambda p, b: module.apply({"params": p}, b))(params, batch))
+    hidden = np.asarray(jax.jit(lambda p, b: module.apply({"params": p}, b))(params, batch))
     rows = np.nonzero(batch.loss_mask > 0)
     logits = module.apply({"params": params}, jnp.asarray(hidden[rows]), method="logits")
     nll = np.asarray(-jax.nn.log_softmax(logits)[np.arange(len(rows[0])), batch.targets[rows]])
@@ -170,13 +170,13 @@ class Case:
         self.singles = [proc.collate([e], cfg.vision, SEQ_LEN, most) for e in alone]
         self.unpacked = proc.collate(alone, cfg.vision, SEQ_LEN)
         self.unpacked_rows = {i: (row, 1) for row, i in enumerate(sorted(self.where))}
-        grads = jit_fast_compile(st.accumulated_grads(self.fns, self.trainable, chunk=CHUNK))
+        grads = jax.jit(st.accumulated_grads(self.fns, self.trainable, chunk=CHUNK))
         self.want_grads, self.want = grads(self.params, stack(self.singles))
 
 
 @pytest.fixture(scope="module")
 def depth_case(tokenizer):
-    params = jit_fast_compile(lambda: nn.unbox(model_lib.init_params(DEPTH_CFG, jax.random.key(1))))()
+    params = jax.jit(lambda: nn.unbox(model_lib.init_params(DEPTH_CFG, jax.random.key(1))))()
     return Case(DEPTH_CFG, params, tokenizer)
 
 
@@ -198,7 +198,7 @@ def test_packed_per_sample_losses_equal_unpacked(depth_case):
 
 def test_packed_gradients_equal_one_by_one_unpacked_without_depth(rgb_case):
     c = rgb_case
-    grads, m = jit_fast_compile(st.accumulated_grads(c.fns, c.trainable, chunk=CHUNK))(c.params, stack([c.packed]))
+    grads, m = jax.jit(st.accumulated_grads(c.fns, c.trainable, chunk=CHUNK))(c.params, stack([c.packed]))
     assert float(m["tokens"]) == float(c.want["tokens"])
     assert float(m["loss"]) == pytest.approx(float(c.want["loss"]), rel=1e-5)
     assert_grads_close(grads, c.want_grads)
@@ -211,7 +211,7 @@ def test_packed_grad_accumulation_on_an_8_device_mesh_equals_one_by_one_unpacked
     mesh = sharding.make_mesh(data=4, fsdp=1, tensor=2)  # 4 rows per micro-batch over 4, heads over 2
     bsh = sharding.batch_shardings(stack(halves), mesh, stacked=True)
     replicated = NamedSharding(mesh, PartitionSpec())
-    fn = jit_fast_compile(
+    fn = jax.jit(
         st.accumulated_grads(c.fns, c.trainable, groups=sharding.batch_shard_count(mesh), chunk=CHUNK),
         in_shardings=(jax.tree.map(lambda _: replicated, c.params), bsh),
     )

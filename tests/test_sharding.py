@@ -7,7 +7,7 @@ import flax.linen as nn
 import jax
 import numpy as np
 import pytest
-from helpers import jit_fast_compile
+from helpers import XLA_DEFAULT_LEVEL
 from hf_reference import tiny_config
 from jax.sharding import PartitionSpec
 from paths import REFERENCE_4B, needs_reference_4b
@@ -43,12 +43,14 @@ def test_init_program_compiles_for_one_run_and_gives_the_default_levels_values(m
         boxed = nn.with_logical_partitioning(nn.initializers.truncated_normal(0.02), ("embed", "mlp"))
         return {"w": boxed(a, (64, 48)), "b": jax.random.uniform(b, (48,))}
 
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=8")  # no level of its own
     program = sharding.init_program(init)
     rng = jax.random.key(7)
     # The options reach XLA (a private field of the lowering: no public accessor); only compile time can tell
     # otherwise, and tests never time.
     assert dict(program.lower(rng)._lowering._compiler_options_kvs) == sharding.INIT_COMPILER_OPTIONS
-    got, want = program(rng), jax.jit(lambda r: sharding.unbox(init(r)))(rng)
+    got = program(rng)
+    want = jax.jit(lambda r: sharding.unbox(init(r)), compiler_options=XLA_DEFAULT_LEVEL)(rng)
     assert jax.tree.map(lambda x, y: np.array_equal(x, y), got, want) == {"w": True, "b": True}  # bit for bit
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=0")  # the user's own level is kept
     assert dict(sharding.init_program(init).lower(rng)._lowering._compiler_options_kvs) == {}
@@ -126,7 +128,7 @@ def test_sharded_forward_with_activation_constraints_equals_unsharded():
     single-device, and the constraints are in the traced program."""
     config = tiny_config(tie_word_embeddings=False)
     model = SpatialPointModel(config)
-    boxed = jit_fast_compile(lambda key: init_params(config, key))(jax.random.key(0))  # jitted: eager init is slow
+    boxed = jax.jit(lambda key: init_params(config, key))(jax.random.key(0))  # jitted: eager init is slow
     params = sharding.unbox(boxed)
     batch = _text_batch()
     mesh = sharding.make_mesh(data=2, fsdp=2, tensor=2)
@@ -135,8 +137,8 @@ def test_sharded_forward_with_activation_constraints_equals_unsharded():
         with sharding.logical_rules(mesh):
             return model.apply({"params": p}, model.apply({"params": p}, x), method="logits")
 
-    want = np.asarray(jit_fast_compile(forward)(params, batch))
-    sharded = jit_fast_compile(lambda p, x: forward(p, x, mesh))
+    want = np.asarray(jax.jit(forward)(params, batch))
+    sharded = jax.jit(lambda p, x: forward(p, x, mesh))
     args = jax.device_put(params, sharding.param_shardings(boxed, mesh)), sharding.shard_batch(batch, mesh)
     assert "sharding_constraint" in sharded.lower(*args).as_text()
     got = sharded(*args)
@@ -147,7 +149,10 @@ def test_sharded_forward_with_activation_constraints_equals_unsharded():
 
 # --- live activation sharding in the compiled train step --------------------------------------------------------------
 
-OPTIM = dict(lr=1e-3, warmup_frac=0.0, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0)
+# eps 1e-6: AdamW's first update lr·g/(|g| + eps) turns a gradient's rounding difference δ into up to lr·δ/eps of a
+# parameter, and the sharded step sums its gradients in another order; at eps 1e-8 one near-zero gradient of 24576
+# once moved a parameter by 1.23e-5 against the 1e-5 bound below (CI, 2026-12-22).
+OPTIM = dict(lr=1e-3, warmup_frac=0.0, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-6, weight_decay=0.0, clip_norm=1.0)
 # Named intermediates of the decoder, with the logical axes the models constrain them to (models/text.py): the
 # attention output entering o_proj [B, T, N, H] and every decoder layer's output [B, T, D].
 NAMED_ACTIVATIONS = {
@@ -239,7 +244,7 @@ def test_train_step_activations_follow_the_rules_and_match_unsharded():
     np.testing.assert_allclose(float(got["loss"]), float(want["loss"]), rtol=1e-6)
     np.testing.assert_allclose(float(got["grad_norm"]), float(want["grad_norm"]), rtol=1e-5)
     assert float(got["tokens"]) == float(want["tokens"]) == loss_mask.sum()
-    # AdamW's first update is ~lr * sign(g) (lr 1e-3): 1e-5 allows a near-zero gradient's sign, not a wrong step.
+    # AdamW's first update is ~lr * sign(g) (lr 1e-3): 1e-5 is 1% of it (a wrong step moves parameters by ~lr).
     jax.tree.map(
         lambda a, b: np.testing.assert_allclose(np.asarray(a), b, atol=1e-5, rtol=0), got_state.params, want_params
     )

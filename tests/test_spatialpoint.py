@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 import torch
 import transformers
-from helpers import jit_fast_compile
 from hf_reference import tiny_config, tiny_hf_model
 
 from sp_jax.hf import checkpoint
@@ -79,7 +78,7 @@ def module_config(config: ModelConfig) -> ModelConfig:
 @functools.cache
 def forward(config: ModelConfig):
     model = SpatialPointModel(config)
-    return jit_fast_compile(lambda p, b: model.apply({"params": p}, model.apply({"params": p}, b), method="logits"))
+    return jax.jit(lambda p, b: model.apply({"params": p}, model.apply({"params": p}, b), method="logits"))
 
 
 def logits(config: ModelConfig, params, batch) -> np.ndarray:
@@ -226,7 +225,7 @@ def test_depth_tower_from_rgb_gives_identical_features(reference):
     assert depth_tower_from_rgb(params, variant("shared")) is params  # nothing to add without a dual tower
     tower = VisionTower(config)
     inputs = example_batch(config).rgb | {"pixel_values": np.random.default_rng(1).standard_normal((4, 1536))}
-    apply = jit_fast_compile(lambda p: tower.apply({"params": p}, inputs))
+    apply = jax.jit(lambda p: tower.apply({"params": p}, inputs))
     (m_rgb, ds_rgb), (m_dep, ds_dep) = apply(copied["visual"]), apply(copied["depth_visual"])
     np.testing.assert_array_equal(m_rgb, m_dep)
     np.testing.assert_array_equal(ds_rgb, ds_dep)

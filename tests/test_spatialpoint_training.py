@@ -8,7 +8,7 @@ test_trainer.py runs the whole two-stage recipe on this model (slow); test_train
 import jax
 import numpy as np
 import pytest
-from helpers import FAST_COMPILE, jit_fast_compile, mini_batch
+from helpers import mini_batch
 
 from sp_jax import sharding
 from sp_jax.configs import common, mini
@@ -46,7 +46,7 @@ def test_stage1_trains_only_its_tower(batch, variant, tower):
     assert ("depth_visual/patch_embed/kernel" in before) == (variant is None)
     bsh = sharding.batch_shardings(batch, MESH, stacked=True)
     step = st.make_train_step(model, layout, bsh, c.train.logits_chunk)
-    state, metrics = step.lower(state, batch).compile(FAST_COMPILE)(state, batch)  # one step: compile-bound
+    state, metrics = step(state, batch)
     after = flat(state.params)
     assert metrics["tokens"] > 0 and np.isfinite(metrics["loss"])
     moved = {k for k in before if not np.array_equal(before[k], after[k])}
@@ -75,7 +75,7 @@ def test_bf16_remat_scanned_gradients_match_float32(batch):
         layout = state_lib.state_layout(model.init, MESH, c.optim, common.STAGE2, 10)
         # One initialisation for both (the runtime settings leave the parameter tree alone): the same weights.
         params = state_lib.random_params(layout, model.init, 0) if params is None else params
-        fn = jit_fast_compile(st.accumulated_grads(model, layout.opt.trainable, chunk=c.train.logits_chunk))
+        fn = jax.jit(st.accumulated_grads(model, layout.opt.trainable, chunk=c.train.logits_chunk))
         g, m = fn(params, batch)
         grads[name], losses[name] = jax.tree.map(np.asarray, g), float(m["loss"])
     assert losses["bf16"] == pytest.approx(losses["f32"], rel=BF16_LOSS_RTOL)

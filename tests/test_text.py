@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
-from helpers import jit_fast_compile
 from hf_reference import tiny_config, tiny_hf_model
 
 from sp_jax.input_pipeline.positions import rope_index, token_types
@@ -105,7 +104,7 @@ def hf_hidden(hf, ids, mask, positions, deepstack=None):
     return _np(out.last_hidden_state)
 
 
-@functools.partial(jit_fast_compile, static_argnums=1)
+@functools.partial(jax.jit, static_argnums=1)
 def run(params, config, ids, mask, positions, deepstack=None, cache=None):
     model = TextDecoder(config)
     embeds = model.apply({"params": params}, ids, method=TextDecoder.embed)
@@ -172,7 +171,7 @@ def test_scan_off_and_remat_give_the_same_values_and_gradients(reference):
             hidden, _ = model.apply({"params": params}, embeds, positions, mask, deepstack)
             return jnp.sum(jnp.sin(hidden) * mask[..., None])
 
-        return jit_fast_compile(jax.value_and_grad(loss))(params)
+        return jax.jit(jax.value_and_grad(loss))(params)
 
     want = value_and_grad(CONFIG)
     for scan, policy in [(True, "dots_with_no_batch_dims"), (False, "full")]:

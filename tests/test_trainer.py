@@ -174,7 +174,8 @@ STEPS = 7  # checkpoints at 3, 6 and 7 (ckpt_every=3)
 
 
 def _cli(workdir, data_path, steps=STEPS):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", JAX_PLATFORMS="cpu")
+    flags = "--xla_force_host_platform_device_count=1 --xla_backend_optimization_level=0"  # the suite's level
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     args = [
         sys.executable,
         "-m",

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import torch
 import transformers
-from helpers import jit_fast_compile
 from hf_reference import hf_vision_forward, hf_vision_to_params, tiny_config, tiny_hf_model
 from paths import REFERENCE_4B, needs_reference_4b
 from transformers import vision_utils
@@ -48,7 +47,7 @@ def _forward(config, params, inputs, method="__call__"):
     key = (config, method)
     if key not in _FORWARDS:
         tower = VisionTower(config)
-        _FORWARDS[key] = jit_fast_compile(lambda p, x: tower.apply({"params": p}, x, method=method))
+        _FORWARDS[key] = jax.jit(lambda p, x: tower.apply({"params": p}, x, method=method))
     return jax.tree.map(np.asarray, _FORWARDS[key](params, inputs))
 
 
@@ -166,7 +165,7 @@ def grad_case(params):
 def _loss_and_grad(config, params, inputs):
     tower = VisionTower(config)
     loss = lambda p: sum(jnp.sum(jnp.sin(y)) for y in tower.apply({"params": p}, inputs))
-    return jax.tree.map(np.asarray, jit_fast_compile(jax.value_and_grad(loss))(params))
+    return jax.tree.map(np.asarray, jax.jit(jax.value_and_grad(loss))(params))
 
 
 def test_scan_off_matches_scan(params, grad_case):

@@ -7,7 +7,6 @@ full-vocabulary cross-entropy of the model with those rows tied (computed here w
 import jax
 import numpy as np
 import pytest
-from helpers import jit_fast_compile
 from test_trainer import config, sample
 
 from sp_jax.configs.common import model_config_from
@@ -68,7 +67,7 @@ def test_rows_outside_stay_tied_and_the_loss_is_the_full_vocabulary_loss(data_pa
 
     # Step 1's reported loss = the uncut head's cross-entropy on the tied start and the first batch.
     full = build_model(model_cfg)
-    ce, aux = jit_fast_compile(lambda p, b: loss.loss_sums(full, p, b, 1, c.train.logits_chunk))(initial, first)
+    ce, aux = jax.jit(lambda p, b: loss.loss_sums(full, p, b, 1, c.train.logits_chunk))(initial, first)
     np.testing.assert_allclose(result.history[0]["loss"], float(ce / aux["tokens"]), rtol=1e-5)
 
     # The logged MFU counts the head the step computes: the cut head's N + 1 columns, not the 151936 rows.
