@@ -90,7 +90,7 @@ def test_run_plumbing_with_test_double(bench_file, tmp_path):
 
     out = tmp_path / "run"
     scores = run_lib.run(bench_file, fake_generate, out, batch_size=3)
-    assert calls == [["t1", "t2", "a1"], ["a2"]]
+    assert calls == [["t1", "t2", "a1"], ["a2", "a2", "a2"]]  # the last batch filled up: one program shape
     preds = [json.loads(line) for line in (out / "predictions.jsonl").read_text().splitlines()]
     assert [p["id"] for p in preds] == ["t1", "t2", "a1", "a2"] and preds[1]["text"] == "[(10, 10, 800)]"
     assert scores.metrics["touchable"]["by_category"] == {"OAP": 1.0, "SAL": 0.0}
@@ -102,6 +102,14 @@ def test_run_plumbing_with_test_double(bench_file, tmp_path):
     for name in figures:
         with Image.open(out / "figures" / name) as im:
             assert im.size[0] > 0 and name in md
+
+
+def test_a_bench_smaller_than_one_batch_is_not_filled_up(bench_file):
+    queries = bench.load_bench(bench_file)
+    calls = []
+    generate = lambda qs: calls.append([q.id for q in qs]) or [q.id for q in qs]
+    assert run_lib.generate_predictions(queries, generate, batch_size=8) == {q.id: q.id for q in queries}
+    assert calls == [["t1", "t2", "a1", "a2"]]  # one program either way: no copies generated
 
 
 def test_run_rejects_a_generate_fn_with_wrong_count(bench_file, tmp_path):

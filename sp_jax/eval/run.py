@@ -75,17 +75,24 @@ def model_generate_fn(
 
 
 def generate_predictions(queries: Sequence[Query], generate_fn: GenerateFn, batch_size: int) -> dict[str, str]:
-    """`{id: text}` for every query, `batch_size` queries per call, with a progress bar."""
+    """`{id: text}` for every query, `batch_size` queries per call, with a progress bar.
+
+    A last partial batch after full ones is filled up with copies of its last query (their answers are dropped), so
+    that a compiled generation program of the full batch is reused instead of a second one compiled for the rest (on
+    an accelerator, minutes for a large model). Greedy answers do not depend on the batch's other rows."""
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     out: dict[str, str] = {}
     with tqdm(total=len(queries), desc="generate", unit="query") as bar:
         for start in range(0, len(queries), batch_size):
-            batch = queries[start : start + batch_size]
-            texts = generate_fn(batch)
-            if len(texts) != len(batch) or not all(isinstance(t, str) for t in texts):
-                raise RuntimeError(f"generate_fn returned {len(texts)} values for {len(batch)} queries (need strings)")
-            out.update((q.id, t) for q, t in zip(batch, texts, strict=True))
+            batch = list(queries[start : start + batch_size])
+            fill = [batch[-1]] * (batch_size - len(batch)) if start else []
+            texts = generate_fn(batch + fill)
+            if len(texts) != len(batch) + len(fill) or not all(isinstance(t, str) for t in texts):
+                raise RuntimeError(
+                    f"generate_fn returned {len(texts)} values for {len(batch) + len(fill)} queries (need strings)"
+                )
+            out.update((q.id, t) for q, t in zip(batch, texts[: len(batch)], strict=True))
             bar.update(len(batch))
     return out
 
