@@ -86,12 +86,10 @@ def generate_predictions(queries: Sequence[Query], generate_fn: GenerateFn, batc
     with tqdm(total=len(queries), desc="generate", unit="query") as bar:
         for start in range(0, len(queries), batch_size):
             batch = list(queries[start : start + batch_size])
-            fill = [batch[-1]] * (batch_size - len(batch)) if start else []
-            texts = generate_fn(batch + fill)
-            if len(texts) != len(batch) + len(fill) or not all(isinstance(t, str) for t in texts):
-                raise RuntimeError(
-                    f"generate_fn returned {len(texts)} values for {len(batch) + len(fill)} queries (need strings)"
-                )
+            padded = batch + [batch[-1]] * (batch_size - len(batch)) if start else batch
+            texts = generate_fn(padded)
+            if len(texts) != len(padded) or not all(isinstance(t, str) for t in texts):
+                raise RuntimeError(f"generate_fn returned {len(texts)} values for {len(padded)} queries (need strings)")
             out.update((q.id, t) for q, t in zip(batch, texts[: len(batch)], strict=True))
             bar.update(len(batch))
     return out
