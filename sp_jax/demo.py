@@ -144,14 +144,13 @@ def curves_hook(config: ml_collections.ConfigDict, queries: Sequence[Query]) -> 
     model_config = model_config_from(config)
 
     @functools.cache
-    def batches() -> tuple[list, grounding.HeldOut]:
-        pairs = grounding.paired_batches(model_config, queries, processor_config(config))
-        return pairs, grounding.HeldOut(model_config, pairs, config.train.logits_chunk)
+    def held_out() -> grounding.HeldOut:
+        chunk = config.train.logits_chunk
+        return grounding.HeldOut(model_config, queries, processor_config(config), logits_chunk=chunk)
 
     def hook(step: int, state: Any) -> dict[str, float]:
-        pairs, held_out = batches()
-        out = {f"heldout/{k}": v for k, v in held_out(state.params).items() if k != "tokens"}
-        rms = grounding.feature_rms(model_config, state.params, pairs[0][0])
+        out = {f"heldout/{k}": v for k, v in held_out()(state.params).items() if k != "tokens"}
+        rms = grounding.feature_rms(model_config, state.params, held_out().pairs[0][0])
         return out | {f"features/{k}": v for k, v in rms.items()}
 
     return hook
@@ -168,7 +167,10 @@ def probe_of(config: ml_collections.ConfigDict, params: Any, step: int, vdir: Pa
     # one query per bench image: the probe reads images only
     images = list({q.image: q for q in queries}.values())
     batches = [own for own, _ in grounding.paired_batches(model_config, images, processor_config(config))]
-    init = sharding.init_program(lambda r: model_lib.init_params(model_config, r))(jax.random.key(config.train.seed))
+    # placed like the trained parameters, so that both share the probe's compiled tower programs
+    placed = jax.tree.map(lambda a: a.sharding, params)
+    init_fn = sharding.init_program(lambda r: model_lib.init_params(model_config, r), placed)
+    init = init_fn(jax.random.key(config.train.seed))
     result = {
         "init": grounding.location_probe(model_config, init, batches),
         "trained": grounding.location_probe(model_config, params, batches),

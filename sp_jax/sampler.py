@@ -11,7 +11,8 @@ outputs → a Batch), `sp-jax eval run` and the trainer's periodic evaluation (b
 predict` (one frame) and the image-dependence check (teacher-forced batches from `batch`).
 
 Shapes are bucketed so repeated calls reuse compiled programs: the sequence is padded to a bucket, the patches to a
-bucket of whole merge blocks; the padding is cut off the results.
+bucket of whole merge blocks; the padding is cut off the results. A run of batches (a bench's generation) passes one
+`GrowingShapes`, so that a batch is padded up to the largest before it and compiles nothing new.
 """
 
 from __future__ import annotations
@@ -48,6 +49,15 @@ def bucket(n: int, minimum: int = 16) -> int:
         return minimum
     step = 2 ** max(n.bit_length() - 3, 0)
     return -(-n // step) * step
+
+
+@dataclasses.dataclass
+class GrowingShapes:
+    """The largest (tokens, patches) of the batches built with it so far. `request_batch` pads a smaller batch up to
+    them, so a run of batches compiles a program only for a batch larger than all before it, not for every bucket."""
+
+    length: int = 0
+    patches: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,16 +105,21 @@ def request_batch(
     padding_side: str = "left",
     pad_to_length: int | None = None,
     pad_patches_to: int | None = None,
+    grow: GrowingShapes | None = None,
 ) -> Batch:
     """Requests → a Batch through `processor` (prompts, or prompt + answer where `Request.answer` is set): the one
     batching path of inference, also used without parameters (the image-dependence check's teacher-forced batches).
-    Shapes default to buckets. Depth goes to the model only when its config has a depth input."""
+    Shapes default to buckets, with `grow` at least its shapes (which it then records). Depth goes to the model only
+    when its config has a depth input."""
     p = processor
     examples = [
         p(r.rgb, r.depth_mm if p.depth_enabled else None, r.instruction, r.answer, r.intrinsics) for r in requests
     ]
     length = pad_to_length or bucket(max(len(e["input_ids"]) for e in examples))
     patches = pad_patches_to or bucket(sum(len(e["rgb"]["pixel_values"]) for e in examples))
+    if grow is not None:
+        grow.length = length = max(length, grow.length)
+        grow.patches = patches = max(patches, grow.patches)
     return collate(examples, p.model_config.vision, length, patches, padding_side, pad_token_id=p.pad_id)
 
 
@@ -168,12 +183,14 @@ class Sampler:
         padding_side: str = "left",
         pad_to_length: int | None = None,
         pad_patches_to: int | None = None,
+        grow: GrowingShapes | None = None,
     ) -> Batch:
-        """Requests → a Batch (prompts, or prompt + answer where `Request.answer` is set). Shapes default to buckets.
+        """Requests → a Batch (prompts, or prompt + answer where `Request.answer` is set). Shapes default to buckets
+        (`request_batch`: with `grow`, at least the largest batch built with it).
 
         Depth goes to the model only when its config has a depth input; an RGB-only model ignores a request's depth.
         """
-        return request_batch(self.processor, requests, padding_side, pad_to_length, pad_patches_to)
+        return request_batch(self.processor, requests, padding_side, pad_to_length, pad_patches_to, grow)
 
     def _put(self, batch: Batch) -> Batch:
         if self.mesh is None:

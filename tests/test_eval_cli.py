@@ -1,19 +1,20 @@
 """`sp-jax eval score` end to end, `eval run`'s plumbing with a test-double generate_fn (no model), and batched
 left-padded decoding against each prompt alone (log-probabilities of the generated tokens)."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 from PIL import Image
-from test_predict import random_params, real_token_config
+from test_predict import ScriptedSampler, random_params, real_token_config
 
 from sp_jax import cli, points
 from sp_jax.eval import bench, report
 from sp_jax.eval import run as run_lib
 from sp_jax.generate import SamplingConfig
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
-from sp_jax.sampler import Request, Sampler
+from sp_jax.sampler import GrowingShapes, Request, Sampler
 
 
 @pytest.fixture
@@ -110,6 +111,24 @@ def test_a_bench_smaller_than_one_batch_is_not_filled_up(bench_file):
     generate = lambda qs: calls.append([q.id for q in qs]) or [q.id for q in qs]
     assert run_lib.generate_predictions(queries, generate, batch_size=8) == {q.id: q.id for q in queries}
     assert calls == [["t1", "t2", "a1", "a2"]]  # one program either way: no copies generated
+
+
+def test_a_bench_generates_at_the_largest_shape_so_far(bench_file):
+    """`sampler_generate_fn` pads each batch at least to the largest before it (one compiled program per bench): a
+    short prompt after a long one gets the long one's shape; a longer one grows it. `request_batch` alone buckets."""
+    sampler = ScriptedSampler(Processor(real_token_config(), ProcessorConfig((64, 64))), "[(500, 500)]")
+    queries = {q.id: q for q in bench.load_bench(bench_file)}
+    long_q = dataclasses.replace(queries["t1"], question="point to the cup left of the box, a little further " * 8)
+    generate = run_lib.sampler_generate_fn(sampler, SamplingConfig(), 4)
+    longer_q = dataclasses.replace(long_q, question=long_q.question * 2)
+    for batch in ([long_q], [queries["t1"]], [longer_q]):
+        assert generate(batch) == ["[(500, 500)]"]
+    shapes = [call["batch"].input_ids.shape for call in sampler.calls]
+    alone = sampler.batch([run_lib.model_input(queries["t1"])]).input_ids.shape
+    assert shapes[1] == shapes[0] != alone and shapes[2][1] > shapes[0][1]
+    grow = GrowingShapes()
+    first = sampler.batch([run_lib.model_input(long_q)], grow=grow)
+    assert (grow.length, grow.patches) == (first.input_ids.shape[1], len(first.rgb["pixel_values"]))
 
 
 def test_run_rejects_a_generate_fn_with_wrong_count(bench_file, tmp_path):

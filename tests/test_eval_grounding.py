@@ -61,6 +61,27 @@ def test_gap_is_zero_for_a_blind_model_and_not_for_a_seeing_one(bench, model):
     assert seeing["gap"] != 0.0 and np.isfinite([seeing["own_ce"], seeing["other_ce"]]).all()
     assert seeing["tokens"] == blind["tokens"] > 0 and seeing["queries"] == len(bench)
     assert "gap +0.00000" in grounding.summary(blind)
+    # 15 queries in batches of 4: the last one filled, so both calls ran one compiled program
+    assert grounding._loss_sums_fn(cfg, 64)._cache_size() == 1
+
+
+def test_a_filled_last_batch_adds_nothing(bench, model):
+    """The copies that fill a last partial batch (15 queries as 4 + 4 + 4 + 3 filled) count no answer token and no
+    feature rms: the tokens are those of the unfilled batches, and changing a copy's text changes no rms."""
+    cfg, params = model
+    proc = ProcessorConfig(image_size=(SIZE, SIZE), max_length=192)
+    held_out = grounding.HeldOut(cfg, bench, proc, batch_size=4)
+    unfilled = grounding.paired_batches(cfg, bench, proc, batch_size=4)
+    assert {own.input_ids.shape[0] for own, _ in held_out.pairs} == {4} and unfilled[-1][0].input_ids.shape[0] == 3
+    tokens = sum(int((np.asarray(b.loss_mask) > 0).sum()) for pair in unfilled for b in pair) / 2
+    assert held_out(params)["tokens"] == tokens
+    last = held_out.pairs[-1][0]
+    ids = np.array(last.input_ids)
+    media = (cfg.image_token_id, cfg.depth.pad_token_id)
+    text = ~np.isin(ids[3], media) & (np.asarray(last.attention_mask)[3] > 0)
+    ids[3, text] = 100  # the copy's text tokens
+    rms = grounding.feature_rms(cfg, params, last)
+    assert grounding.feature_rms(cfg, params, last.replace(input_ids=ids)) == rms
 
 
 def test_cell_oracle_points_at_the_centre_of_the_best_covered_cell(tmp_path):

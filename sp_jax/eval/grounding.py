@@ -52,11 +52,12 @@ def other_image_index(queries: Sequence[Query]) -> list[int]:
 
 
 def paired_batches(
-    model_config: Any, queries: Sequence[Query], processor_config: Any, batch_size: int = 8
+    model_config: Any, queries: Sequence[Query], processor_config: Any, batch_size: int = 8, fill: bool = False
 ) -> list[tuple[Batch, Batch]]:
     """(own, other) batches of `batch_size` queries: each query's reference answer with its own image (and depth),
     then with the image of `other_image_index`. Every image must have the processor's fixed size, so both batches
-    of a pair have identical token sequences."""
+    of a pair have identical token sequences. With `fill`, a last partial batch is filled up to `batch_size` rows
+    with copies of its last query whose loss mask is zero: every batch has one shape and the copies add to no loss."""
     if processor_config.image_size is None:
         raise ValueError("processor_config.image_size: image dependence needs one fixed image size")
     processor = processor_lib.Processor(model_config, processor_config)
@@ -70,14 +71,19 @@ def paired_batches(
             raise ValueError(f"bench query {q.id!r}: no reference answer to score the image dependence with")
         return Request(img.rgb, img.depth_mm, q.question, img.intrinsics, q.answer)
 
-    def collate(requests: list[Request]) -> Batch:
-        return request_batch(processor, requests, "right", processor_config.max_length, len(requests) * patches)
+    def collate(requests: list[Request], real: int) -> Batch:
+        batch = request_batch(processor, requests, "right", processor_config.max_length, len(requests) * patches)
+        return batch.replace(loss_mask=np.where(np.arange(len(requests))[:, None] < real, batch.loss_mask, 0))
 
     others = other_image_index(queries)
     pairs = []
     for start in range(0, len(queries), batch_size):
-        idx = range(start, min(start + batch_size, len(queries)))
-        pairs.append((collate([request(i, i) for i in idx]), collate([request(i, others[i]) for i in idx])))
+        idx = list(range(start, min(start + batch_size, len(queries))))
+        real = len(idx)
+        if fill:
+            idx += idx[-1:] * (batch_size - real)
+        own = collate([request(i, i) for i in idx], real)
+        pairs.append((own, collate([request(i, others[i]) for i in idx], real)))
     return pairs
 
 
@@ -88,10 +94,19 @@ def _loss_sums_fn(model_config: Any, logits_chunk: int) -> Callable[[Any, Batch]
 
 
 class HeldOut:
-    """Teacher-forced answer loss of fixed (own, other) batch pairs for any parameters: one jitted program."""
+    """Teacher-forced answer loss of fixed queries with own vs other images, for any parameters. The batches are
+    built once (`paired_batches`, filled: every batch `batch_size` rows), and one jitted program per (model config,
+    chunk) serves every `HeldOut` of that model: the demo's learning curves and its final evaluation compile it once."""
 
-    def __init__(self, model_config: Any, pairs: Sequence[tuple[Batch, Batch]], logits_chunk: int = 64):
-        self.pairs = list(pairs)
+    def __init__(
+        self,
+        model_config: Any,
+        queries: Sequence[Query],
+        processor_config: Any,
+        batch_size: int = 8,
+        logits_chunk: int = 64,
+    ):
+        self.pairs = paired_batches(model_config, queries, processor_config, batch_size, fill=True)
         self._sums = _loss_sums_fn(model_config, logits_chunk)
 
     def __call__(self, params: Any) -> dict[str, float]:
@@ -124,8 +139,8 @@ def image_dependence(
 ) -> dict[str, float]:
     """Mean answer-token cross-entropy (nats) with own vs other images, their gap (other - own), the own images'
     token accuracy and the token and query counts."""
-    pairs = paired_batches(model_config, queries, processor_config, batch_size)
-    return HeldOut(model_config, pairs, logits_chunk)(params) | {"queries": len(queries)}
+    held_out = HeldOut(model_config, queries, processor_config, batch_size, logits_chunk)
+    return held_out(params) | {"queries": len(queries)}
 
 
 def summary(result: dict[str, float]) -> str:
@@ -154,9 +169,12 @@ def _merged_fn(model_config: Any, tower: str) -> Callable[[Any, Batch], jax.Arra
 
 def feature_rms(model_config: Any, params: Any, batch: Batch) -> dict[str, float]:
     """RMS of the LM's input rows [B, T, D]: image features (`rgb_rms`), depth features (`depth_rms`, with depth),
-    and the text token embeddings around them (`text_rms`), over the batch's real tokens."""
+    and the text token embeddings around them (`text_rms`), over the batch's real tokens (of rows with a supervised
+    token where the batch has a loss mask: a filled batch's copies are left out)."""
     embeds = np.asarray(_embed_fn(model_config)(params, batch))
     ids, real = np.asarray(batch.input_ids), np.asarray(batch.attention_mask) > 0
+    if batch.loss_mask is not None:
+        real &= (np.asarray(batch.loss_mask) > 0).any(-1, keepdims=True)
     kinds = {"rgb_rms": ids == model_config.image_token_id}
     if model_config.depth.enabled:
         kinds["depth_rms"] = ids == model_config.depth.pad_token_id

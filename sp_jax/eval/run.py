@@ -19,7 +19,7 @@ from sp_jax.eval.bench import Query
 from sp_jax.generate import PAPER_SAMPLING, SamplingConfig
 from sp_jax.input_pipeline.processor import Processor, ProcessorConfig
 from sp_jax.models.config import ModelConfig
-from sp_jax.sampler import Request, Sampler
+from sp_jax.sampler import GrowingShapes, Request, Sampler
 
 GenerateFn = Callable[[Sequence[Query]], list[str]]
 
@@ -44,8 +44,11 @@ def missing_depth_message(q: Query, depth_input: str) -> str:
 
 def sampler_generate_fn(sampler: Sampler, sampling: SamplingConfig, max_new_tokens: int, seed: int = 0) -> GenerateFn:
     """A GenerateFn over `sampler`: each call is one left-padded batch of the queries' requests, decoded with the
-    model's tokenizer (special tokens skipped); a fresh sampling key per call, reproducible from `seed`."""
+    model's tokenizer (special tokens skipped); a fresh sampling key per call, reproducible from `seed`. A batch is
+    padded at least to the largest before it (`GrowingShapes`): one compiled program per bench, not one per prompt
+    bucket, and left padding does not change an answer."""
     key = [jax.random.key(seed)]
+    shapes = GrowingShapes()
 
     def generate(queries: Sequence[Query]) -> list[str]:
         if sampler.config.depth.enabled:
@@ -53,7 +56,7 @@ def sampler_generate_fn(sampler: Sampler, sampling: SamplingConfig, max_new_toke
                 if q.model_depth is None:
                     raise bench_lib.BenchError(missing_depth_message(q, sampler.config.depth.input))
         key[0], sub = jax.random.split(key[0])
-        batch = sampler.batch([model_input(q) for q in queries])
+        batch = sampler.batch([model_input(q) for q in queries], grow=shapes)
         return sampler.decode(sampler.generate(batch, max_new_tokens, sampling, sub))
 
     return generate
