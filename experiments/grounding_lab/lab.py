@@ -26,6 +26,7 @@ import test_grounding as task_lib  # noqa: E402  (the test is the one source of 
 from sp_jax.configs import common  # noqa: E402
 from sp_jax.configs import demo as demo_config  # noqa: E402
 from sp_jax.configs import mini as mini_config  # noqa: E402
+from sp_jax.input_pipeline import processor as processor_lib  # noqa: E402
 
 COLOURS = {"red": (220, 30, 30), "green": (30, 200, 30), "blue": (30, 30, 220)}
 
@@ -57,6 +58,18 @@ def scenes(colours: int, named: bool, single: float) -> task_lib.Scenes:
     return make
 
 
+def question_first_prompt(self: processor_lib.Processor, instruction: str) -> str:
+    """`Processor.prompt_text` with the instruction before the image (and depth): under causal attention the image
+    tokens can then attend to the question. The experiment's variant; sp-jax keeps Qwen's image-then-text order."""
+    content: list[dict[str, str]] = [{"type": "text", "text": instruction}, {"type": "image"}]
+    if self.depth_enabled:
+        vision = self.model_config.depth.markers == "vision"
+        start, end = ("<|vision_start|>", "<|vision_end|>") if vision else ("<dpt_start>", "<dpt_end>")
+        content.append({"type": "text", "text": f"{start}<dpt_pad>{end}"})
+    messages = [{"role": "user", "content": content}]
+    return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
+
+
 def demo_of_width(width: int):
     """The demo's model shape (4 text layers, DeepStack 0 and 1) at another `tiny_model` width."""
 
@@ -81,7 +94,10 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=task_lib.BATCH)
     p.add_argument("--width", type=int, default=64, help="--model demo: its tiny_model width (the demo's: 64)")
     p.add_argument("--train", type=int, default=task_lib.TRAIN, help="training frames (the held-out 64 are extra)")
+    p.add_argument("--question-first", action="store_true", help="the instruction before the image in the prompt")
     args = p.parse_args()
+    if args.question_first:
+        processor_lib.Processor.prompt_text = question_first_prompt
     task_lib.SQUARE, task_lib.TRAIN = tuple(args.square), args.train
     get_config = demo_of_width(args.width) if args.model == "demo" else mini_config.get_config
     for seed in args.seeds:
