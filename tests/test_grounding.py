@@ -34,7 +34,8 @@ STEPS, LR = 240, 3e-3
 # Measured (busy machine, XLA's default level): seed 1 gives gap 0.37 nats/token and 87.5% of points inside the
 # square; seed 2 stays on the answer-prior plateau at 240 steps (gap -0.0002, 14% inside), so the test pins seed 1.
 # At the suite's level 0 (tests/conftest.py; last bits differ, so the trajectory does) seed 1 gives gap 0.33 and
-# 72% inside (2026-12-22). Zeroed image features give a gap of exactly 0 (the slow control below).
+# 72% inside (2026-12-22). Zeroed image features give a gap of exactly 0 and 9% inside at level 0 (the slow control
+# below, 2026-12-22).
 MIN_GAP, MIN_INSIDE = 0.1, 0.5
 
 
