@@ -169,8 +169,9 @@ def _merged_fn(model_config: Any, tower: str) -> Callable[[Any, Batch], jax.Arra
 
 def feature_rms(model_config: Any, params: Any, batch: Batch) -> dict[str, float]:
     """RMS of the LM's input rows [B, T, D]: image features (`rgb_rms`), depth features (`depth_rms`, with depth),
-    and the text token embeddings around them (`text_rms`), over the batch's real tokens (of rows with a supervised
-    token where the batch has a loss mask: a filled batch's copies are left out)."""
+    and the text token embeddings around them (`text_rms`), over the real tokens of the rows with a supervised token
+    (a filled batch's copies are left out), so `batch` must be teacher-forced (`paired_batches`): a prompt-only batch
+    has none."""
     embeds = np.asarray(_embed_fn(model_config)(params, batch))
     ids, real = np.asarray(batch.input_ids), np.asarray(batch.attention_mask) > 0
     if batch.loss_mask is not None:
