@@ -436,6 +436,13 @@ def draw_examples(scores: dict[str, metrics_lib.Scores], fig_dir: Path, per_cate
     return lines
 
 
+def _localisation_text(r: dict[str, Any]) -> str:
+    return (
+        f"u corr {_f(r['u_corr'], 2)}, v corr {_f(r['v_corr'], 2)}, spread {_f(r['spread'], 2)}, "
+        f"median {_f(r['median_px_to_mask'], 1)} px to the mask ({r['queries']} queries)"
+    )
+
+
 def _probe_text(r: dict[str, float]) -> str:
     return ", ".join(f"{k} {v:.2f}" for k, v in r.items())
 
@@ -456,6 +463,7 @@ def write_demo_report(
     variants = [n for n in scores if n != "baseline"]
     metrics = {n: s.metrics for n, s in scores.items()}
     heads = {n: headline(metrics[n], metrics["baseline"]) for n in variants}
+    places = {n: grounding.localisation(s.results) for n, s in scores.items()}
     plots = plot_curves(variants, workdir, fig_dir)
     load = os.getloadavg()
     wins = {n: sum(h["better"] for h in hs.values()) for n, hs in heads.items()}
@@ -498,6 +506,11 @@ def write_demo_report(
         f"touchable Acc2D {bound['merged_token']['acc2d']:.3f} on this bench (as patches of "
         f"{bound['patch']['cell_px']} px: {bound['patch']['acc2d']:.3f}); above it, a model localises finer than its "
         "tokens.\n",
+        "Where the touchable points land: per query the mean predicted (u, v) against the reference's, their "
+        "correlation over the queries and spread (1: as wide as the targets, 0: one place for all), and each point's "
+        "distance to its target mask in pixels (0 inside):\n",
+        *[f"- {n}: {_localisation_text(r)}" for n, r in places.items()],
+        "",
         "## Learning curves\n",
         f"Held-out: {args.curve_queries} bench queries spread over the bench, every {config.train.eval_every} steps.\n",
         *[f"![{f}](figures/{f})\n" for f in plots],
@@ -514,6 +527,7 @@ def write_demo_report(
         "image_dependence": dependence,
         "probe": probes,
         "resolution_bound": bound,
+        "localisation": places,
         "timings_s": timings,
         "cpus": os.cpu_count(),
         "load_avg": load,

@@ -68,6 +68,9 @@ def test_demo_end_to_end_and_resume(tmp_path):
     bound = out["resolution_bound"]  # cell_oracle_answers' scores (tests/test_eval_grounding.py)
     assert bound["merged_token"]["cell_px"] == 2 * bound["patch"]["cell_px"]
     assert f"Acc2D {bound['merged_token']['acc2d']:.3f} on this bench" in report
+    places = out["localisation"]  # grounding.localisation (tests/test_eval_grounding.py)
+    assert set(places) == {"depth", "baseline"} and places["baseline"]["spread"] == 0.0
+    assert all(f"- {n}: {demo._localisation_text(r)}" in report for n, r in places.items())
     base = out["metrics"]["baseline"]
     # The baseline answers every query with one point that has a Z, so these are always defined.
     assert base["touchable"]["n_no_point"] == 0 and base["air"]["n_no_point"] == 0

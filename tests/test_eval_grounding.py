@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sp_jax import sharding
+from sp_jax import points, sharding
 from sp_jax.configs import mini
 from sp_jax.configs.common import model_config_from
 from sp_jax.data_engine import cli as data_cli
@@ -106,3 +106,39 @@ def test_cell_oracle_points_at_the_centre_of_the_best_covered_cell(tmp_path):
     assert answers["hit"] == f"[(250, 750, {24 * 32 + 8 + 500})]"
     assert metrics_lib.score(queries, answers).metrics["touchable"]["overall"] == 0.5
     assert metrics_lib.score(queries, grounding.cell_oracle_answers(queries, 4)).metrics["touchable"]["overall"] == 1.0
+
+
+def test_localisation_says_how_the_points_follow_their_targets(tmp_path):
+    """Three 4x4 squares on 32x32 frames. The reference answers: correlation 1, spread 1, 0 px from the mask; the
+    same answers halfway to the centre: correlation 1, spread 0.5; the centre everywhere: no correlation, spread 0;
+    a point 3 px left of its square: 3 px."""
+    corners = {"a": (4, 4), "b": (12, 20), "c": (24, 10)}  # (row, col) of each square's top-left pixel
+    Image.new("RGB", (32, 32)).save(tmp_path / "rgb.png")
+    records, centres = [], {}
+    for name, (row, col) in corners.items():
+        mask = np.zeros((32, 32), bool)
+        mask[row : row + 4, col : col + 4] = True
+        bench_lib.save_mask(tmp_path / f"{name}.png", mask)
+        u, v = points.uv_of_pixel(col + 2, row + 2, 32, 32)
+        centres[name] = (int(u), int(v))
+        records.append(
+            {"id": name, "kind": "touchable", "category": "OAR", "image": "rgb.png", "image_size": [32, 32],
+             "mask": f"{name}.png", "question": "q", "answer": points.format_points([(int(u), int(v), None)])}
+        )  # fmt: skip
+    queries = bench_lib.write_bench(tmp_path / "bench.jsonl", records)
+
+    def places(answers: dict[str, tuple[int, int]]) -> dict:
+        texts = {k: points.format_points([(u, v, None)]) for k, (u, v) in answers.items()}
+        return grounding.localisation(metrics_lib.score(queries, texts).results)
+
+    exact = places(centres)
+    assert exact["u_corr"] == pytest.approx(1.0) and exact["v_corr"] == pytest.approx(1.0)
+    assert exact["spread"] == pytest.approx(1.0) and exact["median_px_to_mask"] == 0.0
+    assert exact["queries"] == exact["points"] == 3
+    halfway = places({k: (500 + (u - 500) // 2, 500 + (v - 500) // 2) for k, (u, v) in centres.items()})
+    assert halfway["u_corr"] > 0.99 and halfway["v_corr"] > 0.99
+    assert halfway["spread"] == pytest.approx(0.5, abs=0.02)
+    centre = places({k: (500, 500) for k in centres})
+    assert centre["u_corr"] is None and centre["v_corr"] is None and centre["spread"] == 0.0
+    u, v = points.uv_of_pixel(1, 6, 32, 32)  # row 6, col 1: 3 px left of square a (cols 4-7)
+    assert places({**centres, "a": (int(u), int(v))})["mean_px_to_mask"] == pytest.approx(1.0)

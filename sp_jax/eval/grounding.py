@@ -15,6 +15,8 @@ Three diagnostics say *why* a model does not read its image, or reads it too coa
   the features themselves carry it.
 - `cell_oracle_answers`: the touchable score of an oracle that resolves the image only to cells of a given size (a
   merged image token's), the bound on Acc2D for a model that finds the right token and points at its centre.
+- `localisation`: where a model's touchable points land when they miss: how their place follows the target's
+  (correlation, spread) and how far from the mask they fall, beside the same numbers of the centre baseline.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 from sp_jax import points
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval.bench import Query
+from sp_jax.eval.metrics import PIXEL_RULES, QueryResult
 from sp_jax.eval.run import model_input
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.models import model as model_lib
@@ -260,3 +263,52 @@ def cell_oracle_answers(queries: Sequence[Query], cell: int) -> dict[str, str]:
         z = int(bench_lib.load_depth(q)[row, col]) if q.depth_ref is not None else 0
         answers[q.id] = points.format_points([(int(u), int(v), z if z > 0 else None)])
     return answers
+
+
+def _correlation(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Pearson correlation; None where either side is constant (a model that gives one place for every query)."""
+    if len(a) < 2 or a.std() == 0 or b.std() == 0:
+        return None
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def localisation(results: Sequence[QueryResult]) -> dict[str, Any]:
+    """How a model's touchable points follow their targets, over the touchable queries of scored `results`.
+
+    Per query, the mean (u, v) of its predicted points against the mean of its reference answer's points:
+    - `u_corr`, `v_corr`: their Pearson correlation over the queries (None for a constant answer such as the centre);
+    - `spread`: the predicted means' standard deviation over the reference means', per axis, averaged. 1 where the
+      answers range as widely as the targets, 0 for one answer everywhere: an unsure model that hedges towards the
+      middle of the targets has a correlation above 0 and a spread well below 1;
+    - `median_px_to_mask`, `mean_px_to_mask`: per predicted point inside the image, the distance in pixels from the
+      pixel it is scored at to the nearest pixel of the target mask (0 inside).
+    `queries` counts the queries with a reference point and at least one predicted point.
+    """
+    predicted, reference, distances = [], [], []
+    for r in results:
+        q = r.query
+        if q.kind != "touchable":
+            continue
+        mask = bench_lib.load_mask(q)
+        ys, xs = np.nonzero(mask)
+        for u, v, _ in r.parsed.points:
+            pixel = PIXEL_RULES[q.pixel_rule](u, v, q.image_size)
+            if pixel is not None and len(ys):
+                distances.append(float(np.sqrt(np.min((ys - pixel[0]) ** 2 + (xs - pixel[1]) ** 2))))
+        ref = points.parse(q.answer).points if q.answer is not None else []
+        if r.parsed.points and ref:
+            predicted.append(np.mean([p[:2] for p in r.parsed.points], axis=0))
+            reference.append(np.mean([p[:2] for p in ref], axis=0))
+    pred, ref = np.reshape(predicted, (-1, 2)), np.reshape(reference, (-1, 2))
+    spread = None
+    if len(ref) >= 2 and (ref.std(axis=0) > 0).all():
+        spread = float(np.mean(pred.std(axis=0) / ref.std(axis=0)))
+    return {
+        "u_corr": _correlation(pred[:, 0], ref[:, 0]),
+        "v_corr": _correlation(pred[:, 1], ref[:, 1]),
+        "spread": spread,
+        "median_px_to_mask": float(np.median(distances)) if distances else None,
+        "mean_px_to_mask": float(np.mean(distances)) if distances else None,
+        "queries": len(pred),
+        "points": len(distances),
+    }
