@@ -257,14 +257,19 @@ class Processor:
         if found:
             raise ValueError(f"{name}: contains special tokens {found}; they would break the prompt structure")
 
-    def prompt_text(self, instruction: str) -> str:
-        """The chat-template user turn + generation prompt, with one placeholder per image / depth segment."""
+    def media_content(self) -> list[dict[str, str]]:
+        """The user turn's chat-template content items of the image and, with depth, its depth segment (one
+        placeholder each)."""
         content: list[dict[str, str]] = [{"type": "image"}]
         if self.depth_enabled:
             vision = self.model_config.depth.markers == "vision"
             start, end = ("<|vision_start|>", "<|vision_end|>") if vision else ("<dpt_start>", "<dpt_end>")
             content.append({"type": "text", "text": f"{start}<dpt_pad>{end}"})
-        content.append({"type": "text", "text": instruction})
+        return content
+
+    def prompt_text(self, instruction: str) -> str:
+        """The chat-template user turn + generation prompt: the image (and depth), then the instruction."""
+        content = [*self.media_content(), {"type": "text", "text": instruction}]
         messages = [{"role": "user", "content": content}]
         return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
 

@@ -61,12 +61,7 @@ def scenes(colours: int, named: bool, single: float) -> task_lib.Scenes:
 def question_first_prompt(self: processor_lib.Processor, instruction: str) -> str:
     """`Processor.prompt_text` with the instruction before the image (and depth): under causal attention the image
     tokens can then attend to the question. The experiment's variant; sp-jax keeps Qwen's image-then-text order."""
-    content: list[dict[str, str]] = [{"type": "text", "text": instruction}, {"type": "image"}]
-    if self.depth_enabled:
-        vision = self.model_config.depth.markers == "vision"
-        start, end = ("<|vision_start|>", "<|vision_end|>") if vision else ("<dpt_start>", "<dpt_end>")
-        content.append({"type": "text", "text": f"{start}<dpt_pad>{end}"})
-    messages = [{"role": "user", "content": content}]
+    messages = [{"role": "user", "content": [{"type": "text", "text": instruction}, *self.media_content()]}]
     return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
 
 
