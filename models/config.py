@@ -23,6 +23,7 @@ DepthTower = Literal["dual", "shared"]
 DepthMarkers = Literal["special", "vision"]
 DepthPositions = Literal["sequential", "aligned"]
 RematPolicy = Literal["none", "full", "dots", "dots_with_no_batch_dims"]
+VisionPositionInit = Literal["normal", "sincos"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,7 +135,7 @@ class DepthConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RuntimeConfig:
-    """How the forward runs; never changes the parameter tree."""
+    """How the forward runs and how a from-scratch init draws; never changes the parameter tree."""
 
     scan_layers: bool = True
     remat_policy: RematPolicy = "none"
@@ -143,6 +144,14 @@ class RuntimeConfig:
     # Slots per block of the segment-aware attention (models/block_attention.py) in the vision tower and in the
     # decoder without a KV cache: blocks of different segments are skipped, so packed rows cost about their samples.
     attention_block: int = 64
+    # The vision towers' position table at a random init: "normal" draws it from N(0, 0.02) as HF does; "sincos"
+    # writes a 2D sine-cosine table (row, column) into it, so every patch starts knowing where it is (models/vision.py).
+    # Loaded weights replace it either way.
+    vision_position_init: VisionPositionInit = "normal"
+
+    def __post_init__(self) -> None:
+        if self.vision_position_init not in ("normal", "sincos"):
+            raise UserError(f"runtime.vision_position_init = {self.vision_position_init!r}: use 'normal' or 'sincos'")
 
 
 @dataclasses.dataclass(frozen=True)

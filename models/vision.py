@@ -16,6 +16,7 @@ dv head dim, Iv MLP width, K DeepStack layers, L blocks.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import flax.linen as nn
@@ -43,6 +44,29 @@ def _dense_init(names: tuple[str, ...]) -> Any:
 
 def _bias_init(names: tuple[str, ...]) -> Any:
     return nn.with_logical_partitioning(nn.initializers.zeros, names)
+
+
+def sincos_position_table(side: int, dim: int) -> jax.Array:
+    """The 2D sine-cosine position table of MAE for a `side` x `side` grid: `[side², dim]` float32, row r·side + c
+    (the layout `vision_layout.vision_inputs` indexes). The first dim/2 channels encode the row, the rest the column,
+    each as sines then cosines of the position times dim/4 frequencies 10000^(-k / (dim/4)), k = 0 .. dim/4 - 1.
+    """
+    if dim % 4:
+        raise ValueError(f"sincos_position_table: dim {dim} must be a multiple of 4")
+    freqs = 1.0 / 10000.0 ** (jnp.arange(dim // 4, dtype=jnp.float32) / (dim // 4))  # [dim/4]
+    angles = jnp.arange(side, dtype=jnp.float32)[:, None] * freqs  # [side, dim/4]
+    axis = jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)  # [side, dim/2]
+    rows = jnp.repeat(axis, side, axis=0)  # row r·side + c holds row r's code
+    cols = jnp.tile(axis, (side, 1))  # ... and column c's
+    return jnp.concatenate([rows, cols], axis=-1)
+
+
+def _sincos_init(key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.Array:
+    del key  # deterministic
+    return sincos_position_table(math.isqrt(shape[0]), shape[1]).astype(dtype)
+
+
+_POSITION_INITS = {"normal": nn.initializers.normal(0.02), "sincos": _sincos_init}
 
 
 class _Attention(nn.Module):
@@ -206,7 +230,9 @@ class VisionTower(nn.Module):
         self.pos_embed = nn.Embed(
             v.num_position_embeddings,
             v.hidden_size,
-            embedding_init=nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vit_pos", "vit_embed")),
+            embedding_init=nn.with_logical_partitioning(
+                _POSITION_INITS[rt.vision_position_init], ("vit_pos", "vit_embed")
+            ),
             dtype=jnp.float32,  # the bilinear sum is done in float32 (docs/qwen3vl.md)
             param_dtype=self._param_dtype,
         )

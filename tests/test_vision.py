@@ -1,5 +1,7 @@
 """Vision tower and its host-side layout against HF transformers' `Qwen3VLVisionModel` (tiny, fully random)."""
 
+import math
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -13,7 +15,7 @@ from transformers import vision_utils
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLVisionModel
 
 from sp_jax.models.config import ModelConfig
-from sp_jax.models.vision import VisionTower
+from sp_jax.models.vision import VisionTower, sincos_position_table
 from sp_jax.models.vision_layout import check_pixel_values, merged_token_counts, vision_inputs
 
 # Compared with HF / PyTorch / float64 references at float32 tolerances (tests/conftest.py).
@@ -216,6 +218,32 @@ def test_tower_rejects_bad_config_and_inputs(params):
         VisionTower(tiny_config(vision={"hidden_act": "relu"})).apply({"params": params}, inputs)
     with pytest.raises(ValueError, match=r"pixel_values: shape \(4, 768\), expected \[N, 1536\]"):
         VisionTower(CONFIG).apply({"params": params}, {**inputs, "pixel_values": np.zeros((4, 768), np.float32)})
+
+
+def test_sincos_position_init_writes_each_patch_its_row_and_column():
+    side, dim = 4, 8  # two frequencies per axis
+    freqs = 1.0 / 10000.0 ** (np.arange(2) / 2)
+    code = lambda p: np.r_[np.sin(p * freqs), np.cos(p * freqs)]
+    expected = np.stack([np.r_[code(r), code(c)] for r in range(side) for c in range(side)])
+    np.testing.assert_allclose(np.asarray(sincos_position_table(side, dim)), expected, atol=1e-6)
+
+    grid = np.array([[1, 4, 4]])
+    inputs = vision_inputs(grid, CONFIG.vision, pixel_values=_pixels(grid))
+    tower = lambda how: VisionTower(CONFIG.replace(runtime={"vision_position_init": how}))
+    init = lambda how: tower(how).init(jax.random.key(0), inputs)
+    table = nn.unbox(init("sincos")["params"]["pos_embed"]["embedding"])
+    side = math.isqrt(CONFIG.vision.num_position_embeddings)
+    np.testing.assert_allclose(np.asarray(table), np.asarray(sincos_position_table(side, CONFIG.vision.hidden_size)))
+    # From it alone a linear read-out recovers every table cell's row and column exactly.
+    rows, cols = np.divmod(np.arange(side * side), side)
+    features = np.c_[np.asarray(table), np.ones(side * side)]
+    for place in (rows, cols):
+        fit = features @ np.linalg.lstsq(features, place, rcond=None)[0]
+        np.testing.assert_allclose(fit, place, atol=1e-3)
+    normal = np.asarray(nn.unbox(init("normal")["params"]["pos_embed"]["embedding"]))
+    assert 0.015 < normal.std() < 0.025  # HF's N(0, 0.02)
+    with pytest.raises(ValueError, match="runtime.vision_position_init = 'zeros'"):
+        CONFIG.replace(runtime={"vision_position_init": "zeros"})
 
 
 @needs_reference_4b
