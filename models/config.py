@@ -11,7 +11,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from sp_jax.errors import UserError
 from sp_jax.tokenizer import DEPTH_TOKENS
@@ -150,8 +150,11 @@ class RuntimeConfig:
     vision_position_init: VisionPositionInit = "normal"
 
     def __post_init__(self) -> None:
-        if self.vision_position_init not in ("normal", "sincos"):
-            raise UserError(f"runtime.vision_position_init = {self.vision_position_init!r}: use 'normal' or 'sincos'")
+        if self.vision_position_init not in get_args(VisionPositionInit):
+            raise UserError(
+                f"runtime.vision_position_init = {self.vision_position_init!r}: "
+                f"use one of {get_args(VisionPositionInit)}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
