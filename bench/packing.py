@@ -23,6 +23,7 @@ is then flagged `busy`), and records the load before and after.
     python bench/packing.py                      # a few minutes on 2 CPU cores
     python bench/packing.py --scale 0.5 --scenes 2
     python bench/packing.py --allow-busy         # on a busy machine: flagged, not a measurement
+    python bench/packing.py --tiny --allow-busy  # microscopic smoke run (its step at XLA level 0; not a measurement)
 """
 
 from __future__ import annotations
@@ -127,7 +128,10 @@ def run(args: argparse.Namespace) -> dict:
 
     fns = adapter.build_model(cfg)
     params = jax.jit(lambda: nn.unbox(fns.init(jax.random.key(0))))()
-    grads = jax.jit(st.accumulated_grads(fns, jax.tree.map(lambda _: True, params), chunk=args.logits_chunk))
+    grads = jax.jit(
+        st.accumulated_grads(fns, jax.tree.map(lambda _: True, params), chunk=args.logits_chunk),
+        compiler_options=common.TINY_COMPILER_OPTIONS if args.tiny else None,
+    )
     stacked = {
         name: [jax.device_put(batch_lib.stack([b])) for b in batches]
         for name, batches in (("padded", padded), ("packed", packed))
@@ -144,6 +148,7 @@ def run(args: argparse.Namespace) -> dict:
 
     times = common.timeit_interleaved({n: pass_over(n) for n in stacked}, warmup=1, repeats=args.repeats)
     out = {
+        "tiny": args.tiny,
         "records": len(records),
         "frame_sizes_hw": [list(s) for s in sizes],
         "real_frame_sizes_hw": [list(s) for s in real],
@@ -155,7 +160,7 @@ def run(args: argparse.Namespace) -> dict:
     for name, batches in (("padded", padded), ("packed", packed)):
         u = [metrics.utilisation(b) for b in batches]
         real_tokens = sum(int((np.asarray(b.attention_mask) != 0).sum()) for b in batches)
-        samples = sum(metrics.sample_count(b) for b in batches)
+        samples = sum(len(metrics.segment_lengths(b)) for b in batches)
         t = times[name]["median_s"]
         out["modes"][name] = {
             "token_utilisation": sum(x["token_utilisation"] for x in u) / len(u),
@@ -177,8 +182,13 @@ def run(args: argparse.Namespace) -> dict:
     return out
 
 
-def main() -> None:
+# --tiny: frames of 32-72 px, one scene per size, one short batch per mode, one timed pass.
+TINY = {"scale": 0.1, "scenes": 1, "seq_len": 256, "batch": 4, "batches": 1, "repeats": 1}
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tiny", action="store_true", help="microscopic data and batches (smoke test)")
     parser.add_argument("--scale", type=float, default=0.25, help="frame sizes (and pixel bounds) scaled for CPU")
     parser.add_argument("--scenes", type=int, default=2, help="synthetic scenes per frame size")
     parser.add_argument("--rgbd", default=RGBD, help="real RGB-D frames whose sizes join the mix")
@@ -192,7 +202,9 @@ def main() -> None:
     parser.add_argument("--logits-chunk", type=int, default=64)
     parser.add_argument("--attention-block", type=int, default=0, help="model.runtime.attention_block (0: default)")
     common.add_common_args(parser)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
     bench = common.BenchRun("packing", args.allow_busy)
     with contextlib.redirect_stdout(sys.stderr):  # TFDS / grain progress goes to stderr
         out = run(args)

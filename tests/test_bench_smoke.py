@@ -122,3 +122,17 @@ def test_scale_bench(capsys):
     assert cell["peak_bytes"] >= cell["argument_bytes"] and cell["temp_bytes"] > 0
     assert set(cell["fits_gib"]) == {"16", "32", "80"}
     assert r["tokens_per_step"] == 8 * 32 and positive(r["flops_per_token"])
+
+
+def test_packing_bench(capsys):
+    """Packed native-resolution rows vs padding on the tiny data set: utilisations, rates and sample counts filled."""
+    r = run_bench("packing", capsys)
+    assert r["tiny"] is True and r["records"] > 0
+    padded, packed = r["modes"]["padded"], r["modes"]["packed"]
+    for mode in (padded, packed):
+        assert 0 < mode["token_utilisation"] <= 1 and 0 < mode["patch_utilisation"] <= 1
+        assert positive(mode["real_tokens_per_s"]) and positive(mode["samples_per_s"])
+    # One sample per padded row; a packed row holds several.
+    assert padded["samples_per_batch"] == padded["batch_shape"][0]
+    assert packed["samples_per_batch"] > packed["batch_shape"][0]
+    assert positive(r["ratio_real_tokens_per_s"])
