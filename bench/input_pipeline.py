@@ -7,6 +7,7 @@ through the real trainer on a batch held in memory, so the ratio `pipeline / tra
 the step fed (> 1) or the step waits for data (< 1).
 
     python bench/input_pipeline.py [--config demo] [--scenes 12] [--batches 12] [--workers 0,1,2] [--train-steps 6]
+    python bench/input_pipeline.py --tiny --allow-busy   # the mini config, 2 scenes, no workers (smoke test)
 
 Refuses to run when the 1-minute load at start is above 1 (`--allow-busy` runs anyway and flags the JSON busy). No
 roofline: the pipeline is host-side decoding and resizing, not a FLOP- or bandwidth-bound kernel; its figure of merit
@@ -69,8 +70,13 @@ def train_step_rate(config, model_cfg, stage: int, steps: int, workdir: Path, in
     return config.train.batch_size / statistics.median(times)
 
 
+# --tiny: the mini config's sizes, two scenes, two batches in the main process, one timed step per stage.
+TINY = {"config": "mini", "scenes": 2, "batches": 2, "workers": "0", "train_steps": 1}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tiny", action="store_true", help="microscopic data set and peer (smoke test)")
     parser.add_argument("--config", default="demo", help="configs/<name>.py whose data/train sizes to use")
     parser.add_argument("--scenes", type=int, default=12, help="synthetic scenes in the benchmark data set")
     parser.add_argument("--size", default="256,256", help="H,W of the synthetic frames (resized to image_size)")
@@ -79,6 +85,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--train-steps", type=int, default=6, help="timed train steps per stage (0: skip the peer)")
     common.add_common_args(parser)
     args = parser.parse_args(argv)
+    if args.tiny:
+        vars(args).update(TINY)
     bench = common.BenchRun("input_pipeline", args.allow_busy)
     # TFDS and the trainer print progress to stdout; keep stdout for the one JSON object.
     with contextlib.redirect_stdout(sys.stderr):

@@ -136,3 +136,16 @@ def test_packing_bench(capsys):
     assert padded["samples_per_batch"] == padded["batch_shape"][0]
     assert packed["samples_per_batch"] > packed["batch_shape"][0]
     assert positive(r["ratio_real_tokens_per_s"])
+
+
+def test_input_pipeline_bench(capsys):
+    """The grain pipeline's rate and the train step it feeds, on the mini config: every rate and ratio filled."""
+    r = run_bench("input_pipeline", capsys)
+    assert r["config"] == "mini" and r["records"] > 0
+    assert positive(r["pipeline"]["workers_0"]["samples_per_s"])
+    for stage in (1, 2):
+        rate = r[f"train_step_stage{stage}_samples_per_s"]
+        assert positive(rate)
+        assert r[f"ratio_best_pipeline_to_stage{stage}"] == pytest.approx(
+            r["pipeline"]["workers_0"]["samples_per_s"] / rate, rel=0.02
+        )
