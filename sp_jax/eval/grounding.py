@@ -31,7 +31,7 @@ import numpy as np
 from sp_jax import points
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval.bench import Query
-from sp_jax.eval.metrics import PIXEL_RULES, QueryResult
+from sp_jax.eval.metrics import QueryResult
 from sp_jax.eval.run import model_input
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.models import model as model_lib
@@ -281,7 +281,7 @@ def localisation(results: Sequence[QueryResult]) -> dict[str, Any]:
       answers range as widely as the targets, 0 for one answer everywhere: an unsure model that hedges towards the
       middle of the targets has a correlation above 0 and a spread well below 1;
     - `median_px_to_mask`, `mean_px_to_mask`: per predicted point inside the image, the distance in pixels from the
-      pixel it is scored at to the nearest pixel of the target mask (0 inside).
+      pixel it is scored at (`PointResult.pixel`) to the nearest pixel of the target mask (0 inside).
     `queries` counts the queries with a reference point and at least one predicted point.
     """
     predicted, reference, distances = [], [], []
@@ -289,12 +289,10 @@ def localisation(results: Sequence[QueryResult]) -> dict[str, Any]:
         q = r.query
         if q.kind != "touchable":
             continue
-        mask = bench_lib.load_mask(q)
-        ys, xs = np.nonzero(mask)
-        for u, v, _ in r.parsed.points:
-            pixel = PIXEL_RULES[q.pixel_rule](u, v, q.image_size)
-            if pixel is not None and len(ys):
-                distances.append(float(np.sqrt(np.min((ys - pixel[0]) ** 2 + (xs - pixel[1]) ** 2))))
+        ys, xs = np.nonzero(bench_lib.load_mask(q))
+        for p in r.points:  # the parsed points at the pixels `metrics.score` scored them at
+            if p.pixel is not None and not p.z_out_of_range and len(ys):
+                distances.append(float(np.sqrt(np.min((ys - p.pixel[0]) ** 2 + (xs - p.pixel[1]) ** 2))))
         ref = points.parse(q.answer).points if q.answer is not None else []
         if r.parsed.points and ref:
             predicted.append(np.mean([p[:2] for p in r.parsed.points], axis=0))

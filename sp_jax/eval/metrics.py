@@ -58,6 +58,7 @@ class PointResult:
     z_err_mm: float | None = None  # |Z - Z_ref| (touchable with a reference depth)
     z_ref_invalid: bool = False  # touchable: the reference depth is 0 (invalid) at this point's pixel
     z_out_of_range: bool = False  # touchable: u, v in range but Z outside (0, 65535] (scored in 2D, not in MAE_Z)
+    pixel: tuple[int, int] | None = None  # touchable: the (row, col) it was scored at; None outside the image
 
 
 @dataclass
@@ -110,7 +111,7 @@ def score_touchable(q: Query, parsed: points.ParseResult) -> list[PointResult]:
     out = []
     for uvz, bad_z in candidates:
         pixel = lookup(uvz[0], uvz[1], q.image_size)
-        result = PointResult(tuple(uvz), pixel is not None and bool(mask[pixel]), z_out_of_range=bad_z)
+        result = PointResult(tuple(uvz), pixel is not None and bool(mask[pixel]), z_out_of_range=bad_z, pixel=pixel)
         if depth is not None and pixel is not None and uvz[2] is not None and not bad_z:
             ref = int(depth[pixel])
             result.z_err_mm, result.z_ref_invalid = (float(abs(uvz[2] - ref)), False) if ref > 0 else (None, True)
