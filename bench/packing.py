@@ -157,15 +157,16 @@ def run(args: argparse.Namespace) -> dict:
         "attention_block": cfg.runtime.attention_block,
         "modes": {},
     }
-    for name, batches in (("padded", padded), ("packed", packed)):
+    modes = {"padded": padded, "packed": packed}
+    real_tokens = {n: sum(int((np.asarray(b.attention_mask) != 0).sum()) for b in bs) for n, bs in modes.items()}
+    for name, batches in modes.items():
         u = [metrics.utilisation(b) for b in batches]
-        real_tokens = sum(int((np.asarray(b.attention_mask) != 0).sum()) for b in batches)
         samples = sum(len(metrics.segment_lengths(b)) for b in batches)
         t = times[name]["median_s"]
         out["modes"][name] = {
             "token_utilisation": sum(x["token_utilisation"] for x in u) / len(u),
             "patch_utilisation": sum(x["patch_utilisation"] for x in u) / len(u),
-            "real_tokens_per_s": real_tokens / t,
+            "real_tokens_per_s": real_tokens[name] / t,
             "samples_per_s": samples / t,
             "samples_per_batch": samples / len(batches),
             "batch_shape": list(np.shape(batches[0].input_ids)),
@@ -174,7 +175,6 @@ def run(args: argparse.Namespace) -> dict:
         }
     out["modes"]["padded"].update(image_size=side, seq_len=padded_len)
     out["modes"]["packed"].update(seq_len=args.seq_len, patches_per_row=patches_per_row)
-    real_tokens = {n: sum(int((np.asarray(b.attention_mask) != 0).sum()) for b in bs) for n, bs in stacked.items()}
     out["ratio_real_tokens_per_s"] = (
         common.paired_ratio(times["padded"], times["packed"]) * real_tokens["packed"] / real_tokens["padded"]
     )
