@@ -129,6 +129,15 @@ def add_common_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def parse_args(parser: argparse.ArgumentParser, argv: list[str] | None, tiny: dict[str, Any]) -> argparse.Namespace:
+    """`parser.parse_args(argv)`; with `--tiny`, the values in `tiny` replace the defaults, and flags given on the
+    command line still win (`--tiny --repeats 3` repeats 3 times)."""
+    args = parser.parse_args(argv)
+    if args.tiny:  # argparse leaves a namespace's values where no flag is given
+        args = parser.parse_args(argv, namespace=argparse.Namespace(**tiny))
+    return args
+
+
 class BenchRun:
     """One bench invocation: the load gate at start, the load and machine info at the end.
 

@@ -84,9 +84,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", default="0,1,2")
     parser.add_argument("--train-steps", type=int, default=6, help="timed train steps per stage (0: skip the peer)")
     common.add_common_args(parser)
-    args = parser.parse_args(argv)
-    if args.tiny:
-        vars(args).update(TINY)
+    args = common.parse_args(parser, argv, TINY)
     bench = common.BenchRun("input_pipeline", args.allow_busy)
     # TFDS and the trainer print progress to stdout; keep stdout for the one JSON object.
     with contextlib.redirect_stdout(sys.stderr):

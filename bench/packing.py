@@ -202,9 +202,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--logits-chunk", type=int, default=64)
     parser.add_argument("--attention-block", type=int, default=0, help="model.runtime.attention_block (0: default)")
     common.add_common_args(parser)
-    args = parser.parse_args(argv)
-    if args.tiny:
-        vars(args).update(TINY)
+    args = common.parse_args(parser, argv, TINY)
     bench = common.BenchRun("packing", args.allow_busy)
     with contextlib.redirect_stdout(sys.stderr):  # TFDS / grain progress goes to stderr
         out = run(args)

@@ -115,7 +115,9 @@ def main(argv: list[str] | None = None) -> None:
     state = fresh_state(layout, jax.device_put(params, layout.param_shardings))
     stacked = stack([micro])  # grad_accum = 1
     stacked_sh = sharding.batch_shardings(stacked, mesh, stacked=True)
-    step_fn = make_train_step(model, layout, stacked_sh, chunk)
+    # The trainer's default logging cadence: every log_every-th step also computes the per-group norms.
+    log_every = base_config().train.log_every
+    step_fn = make_train_step(model, layout, stacked_sh, chunk, log_every)
     device_batch = jax.device_put(stacked, stacked_sh)
     if tiny:
         # The smoke run compiles the same step at XLA's backend optimisation level 0 (no LLVM optimisation of the
@@ -212,6 +214,7 @@ def main(argv: list[str] | None = None) -> None:
             "seq_len": seq_len,
             "supervised_tokens_per_sample": supervised,
             "logits_chunk": chunk,
+            "log_every": log_every,
             "lm_head_rows_per_sample": head_rows,
             "params": int(sum(np.prod(x.shape) for x in jax.tree.leaves(params))),
             "vision": {"depth": config.vision.depth, "hidden": config.vision.hidden_size},

@@ -4,6 +4,7 @@ roofline arithmetic. No timing assertions (timings belong to the benches, never 
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import json
 import math
@@ -100,6 +101,18 @@ def test_busy_machine_is_refused_unless_allowed(monkeypatch, capsys):
     monkeypatch.setattr(common, "loadavg", lambda: [0.4, 0.5, 0.6])
     quiet = common.BenchRun("x", allow_busy=False).finish({})
     assert quiet["busy"] is False and "warning" not in quiet
+
+
+def test_tiny_replaces_defaults_and_given_flags_win():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--tiny", action="store_true")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--scale", type=float, default=0.25)
+    tiny = {"repeats": 1, "scale": 0.1}
+    assert vars(common.parse_args(parser, ["--tiny"], tiny)) == {"tiny": True, "repeats": 1, "scale": 0.1}
+    given = common.parse_args(parser, ["--tiny", "--repeats", "3"], tiny)
+    assert (given.repeats, given.scale) == (3, 0.1)
+    assert vars(common.parse_args(parser, [], tiny)) == {"tiny": False, "repeats": 5, "scale": 0.25}
 
 
 def test_roofline_fraction_is_the_sum_of_phase_floors_over_the_time():

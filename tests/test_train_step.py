@@ -145,6 +145,30 @@ def test_stage2_moves_everything():
         assert not np.array_equal(a, b), path
 
 
+def test_group_norms_only_on_logged_steps():
+    """The per-group norms are computed on every `log_every`-th step and the last, NaN on the others; the update
+    itself does not depend on them."""
+    mesh = sharding.make_mesh(1, 1, 1, devices=jax.devices()[:1])
+    runs = []
+    for every in (1, 2):
+        layout, state, bsh = setup(mesh, common.STAGE2, total_steps=3)
+        fn = st.make_train_step(FNS, layout, bsh, logits_chunk=4, log_every=every, total_steps=3)
+        history = []
+        for i in range(3):
+            state, m = fn(state, jax.device_put(stack(micro_batch(i)), bsh))
+            history.append(metrics.to_host(m))
+        runs.append((host(state.params), history))
+    (p1, every_step), (p2, every_other) = runs
+    keys = [k for k in every_step[0] if k.startswith(("grad_norm/", "update_norm/"))]
+    assert keys
+    for k in keys:
+        assert all(np.isfinite(m[k]) and m[k] > 0 for m in every_step), k
+        assert np.isnan(every_other[0][k]), k  # step 1: not logged
+        assert every_other[1][k] == pytest.approx(every_step[1][k], rel=1e-6), k  # step 2: a multiple of 2
+        assert every_other[2][k] == pytest.approx(every_step[2][k], rel=1e-6), k  # step 3: the last
+    jax.tree.map(np.testing.assert_array_equal, p1, p2)
+
+
 # Supervised tokens per row, uneven across rows, micro-batches and batch shards: on the (2, 2, 2) mesh the 4 batch
 # shards of micro-batch 0 hold 1 + 9, 2 + 2, 13 + 1, 5 + 3 tokens, and the two micro-batches 36 and 15 in all. A
 # per-shard or per-micro-batch mean (instead of one token-weighted mean) gives another loss and other gradients.

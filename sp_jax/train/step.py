@@ -75,6 +75,8 @@ def make_train_step(
     layout: StateLayout,
     batch_shardings: Batch,
     logits_chunk: int = 64,
+    log_every: int = 1,
+    total_steps: int = 0,
 ) -> Callable[[TrainState, Batch], tuple[TrainState, dict]]:
     """`train_step(state, batch) -> (state, metrics)`, jitted with the layout's shardings, donating `state`.
 
@@ -82,6 +84,8 @@ def make_train_step(
     `logits_chunk`: LM-head rows computed at once per batch shard (memory `[chunk, V]` per shard at a time). The step
     is traced under the mesh and the logical-axis rules (`sharding.logical_rules`), so the models' activation
     constraints act.
+    `log_every`, `total_steps`: the steps the trainer logs (a multiple of `log_every`, and the last); only they compute
+    the per-group gradient and update norms, the other steps return NaN for them (one compiled program either way).
     """
     opt, shardings = layout.opt, layout.shardings
     grads_fn = accumulated_grads(fns, opt.trainable, sharding.batch_shard_count(layout.mesh), logits_chunk)
@@ -99,8 +103,16 @@ def make_train_step(
         params = fns.keep_vocab(params)
         metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
         # Per part of the model (towers, mergers, DeepStack, LM, embedding): what the loss asks of it and what moves.
-        metrics.update(group_norms("grad_norm", grads) | group_norms("update_norm", updates))
+        # Two more passes over every parameter (4-8% of the bench's step), so only on the steps that are logged.
+        logged = ((state.step + 1) % log_every == 0) | (state.step + 1 == total_steps)
+        metrics.update(jax.lax.cond(logged, norms, skipped_norms, grads, updates))
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    def norms(grads: Any, updates: Any) -> dict[str, jax.Array]:
+        return group_norms("grad_norm", grads) | group_norms("update_norm", updates)
+
+    def skipped_norms(grads: Any, updates: Any) -> dict[str, jax.Array]:
+        return jax.tree.map(lambda x: jnp.full(x.shape, jnp.nan, x.dtype), jax.eval_shape(norms, grads, updates))
 
     replicated = NamedSharding(layout.mesh, PartitionSpec())
     return jax.jit(

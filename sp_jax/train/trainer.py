@@ -322,7 +322,7 @@ def train(
                 if step_fn is None:
                     _check_process_local(batch)
                     batch_sh = sharding.batch_shardings(batch, mesh, stacked=True)
-                    step_fn = make_train_step(model, layout, batch_sh, tc.logits_chunk)
+                    step_fn = make_train_step(model, layout, batch_sh, tc.logits_chunk, tc.log_every, total)
                 global_batch = jax.tree.map(jax.make_array_from_process_local_data, batch_sh, batch)
                 host = {
                     "tokens": float((batch.attention_mask != 0).sum()) * jax.process_count(),
