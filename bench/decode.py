@@ -54,22 +54,24 @@ def decode_phases(config, parts: dict[str, int], batch: int, prompt: int, patche
     return {"prefill": (prefill_flops, float(parts["total"])), "decode": (step_flops, step_bytes)}
 
 
+# --tiny: small images and short prompts, two timed calls per batch size, a small roofline.
+TINY = {"image_size": 64, "instruction_tokens": 8, "repeats": 2, "matmul_n": 256, "read_mib": 8}
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tiny", action="store_true", help="microscopic config (smoke test)")
     p.add_argument("--batches", default="1,4,16")
-    p.add_argument("--image-size", type=int, default=None)
-    p.add_argument("--instruction-tokens", type=int, default=None)
+    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--instruction-tokens", type=int, default=33)
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--repeats", type=int, default=None)
-    p.add_argument("--matmul-n", type=int, default=None)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--matmul-n", type=int, default=2048, help="side of the roofline's square matmul")
+    p.add_argument("--read-mib", type=int, default=256, help="size of the roofline's read buffer")
     common.add_common_args(p)
-    args = p.parse_args(argv)
+    args = common.parse_args(p, argv, TINY)
     run = common.BenchRun("decode", args.allow_busy)
-    tiny = args.tiny
-    image_size = args.image_size or (64 if tiny else 224)
-    instr = args.instruction_tokens if args.instruction_tokens is not None else (8 if tiny else 33)
-    repeats = args.repeats or (2 if tiny else 5)
+    tiny, image_size, instr, repeats = args.tiny, args.image_size, args.instruction_tokens, args.repeats
 
     common.set_torch_threads()
     import jax  # noqa: PLC0415
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
     hf_model.eval()
     model = Model(config, jax.device_put(params))
     parts = common.param_bytes(params)
-    roof = common.Roofline(args.matmul_n or (256 if tiny else 2048), (8 if tiny else 256) * 2**20)
+    roof = common.Roofline(args.matmul_n, args.read_mib * 2**20)
     roof.sample()
     result: dict = {}
 

@@ -54,32 +54,40 @@ def flops_per_sample(config, seq_len: int, head_positions: float, patches: int) 
     }
 
 
+# --tiny: a batch of 2 small images and short prompts, one warm-up, two timed steps, a small roofline.
+TINY = {
+    "batch": 2,
+    "image_size": 64,
+    "instruction_tokens": 8,
+    "warmup": 1,
+    "repeats": 2,
+    "matmul_n": 256,
+    "read_mib": 8,
+}
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--tiny", action="store_true", help="microscopic config and batch (smoke test)")
-    p.add_argument("--batch", type=int, default=None)
-    p.add_argument("--image-size", type=int, default=None)
-    p.add_argument("--instruction-tokens", type=int, default=None)
+    p.add_argument("--batch", type=int, default=4)
+    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--instruction-tokens", type=int, default=33)
     p.add_argument("--answer-tokens", type=int, default=20)
     p.add_argument("--logits-chunk", type=int, default=32, help="sp-jax's LM-head rows per chunk (train.logits_chunk)")
-    p.add_argument("--warmup", type=int, default=None)
-    p.add_argument("--repeats", type=int, default=None)
-    p.add_argument("--matmul-n", type=int, default=None)
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--matmul-n", type=int, default=2048, help="side of the roofline's square matmul")
+    p.add_argument("--read-mib", type=int, default=256, help="size of the roofline's read buffer")
     p.add_argument("--remat", default="none", help="sp-jax runtime.remat_policy")
     p.add_argument("--no-scan", action="store_true", help="sp-jax runtime.scan_layers=False")
     p.add_argument("--skip-hf", action="store_true", help="sp-jax only (profiling); the ratio keys are null")
     p.add_argument("--profile-dir", default="", help="write a jax.profiler trace of 2 timed sp-jax steps here")
     common.add_common_args(p)
-    args = p.parse_args(argv)
+    args = common.parse_args(p, argv, TINY)
     run = common.BenchRun("train_step", args.allow_busy)
 
-    tiny = args.tiny
-    batch = args.batch or (2 if tiny else 4)
-    image_size = args.image_size or (64 if tiny else 224)
-    instr = args.instruction_tokens if args.instruction_tokens is not None else (8 if tiny else 33)
-    warmup = args.warmup if args.warmup is not None else (1 if tiny else 3)
-    repeats = args.repeats or (2 if tiny else 5)
-    matmul_n = args.matmul_n or (256 if tiny else 2048)
+    tiny, batch, image_size, instr = args.tiny, args.batch, args.image_size, args.instruction_tokens
+    warmup, repeats, matmul_n = args.warmup, args.repeats, args.matmul_n
 
     common.set_torch_threads()
     import jax  # noqa: PLC0415
@@ -139,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
             sp_step()
 
     # --- HF transformers + torch AdamW ------------------------------------------------------------------------------
-    roof = common.Roofline(matmul_n, (8 if tiny else 256) * 2**20)
+    roof = common.Roofline(matmul_n, args.read_mib * 2**20)
     hf_t, hf_first_loss = None, None
     fns = {"sp": sp_step, "roofline": roof.sample}
     if not args.skip_hf:
