@@ -45,6 +45,12 @@ NORM_GROUPS: tuple[tuple[str, str], ...] = (
 )
 
 
+def is_logged(step: Any, log_every: int, total: int) -> Any:
+    """Whether the trainer logs step `step` (1-based): every `log_every`-th and the last. Works on Python ints and on
+    traced step counters alike."""
+    return (step % log_every == 0) | (step == total)
+
+
 def group_norms(prefix: str, tree: Any) -> dict[str, jax.Array]:
     """`{prefix/group: L2 norm}` over the `NORM_GROUPS` a tree of parameter shape holds (traceable)."""
     squares: dict[str, list[jax.Array]] = {}

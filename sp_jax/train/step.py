@@ -23,7 +23,7 @@ from sp_jax import sharding
 from sp_jax.models.adapter import ModelFns
 from sp_jax.models.batch import Batch
 from sp_jax.train import loss
-from sp_jax.train.metrics import group_norms
+from sp_jax.train.metrics import group_norms, is_logged
 from sp_jax.train.state import StateLayout, TrainState
 
 
@@ -104,7 +104,7 @@ def make_train_step(
         metrics.update({f"lr/{name}": sched(state.step) for name, sched in opt.schedules.items()})
         # Per part of the model (towers, mergers, DeepStack, LM, embedding): what the loss asks of it and what moves.
         # Two more passes over every parameter (4-8% of the bench's step), so only on the steps that are logged.
-        logged = ((state.step + 1) % log_every == 0) | (state.step + 1 == total_steps)
+        logged = is_logged(state.step + 1, log_every, total_steps)
         metrics.update(jax.lax.cond(logged, norms, skipped_norms, grads, updates))
         return TrainState(step=state.step + 1, params=params, opt_state=opt_state), metrics
 

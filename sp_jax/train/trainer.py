@@ -230,7 +230,7 @@ class _StepLog:
             patch_utilisation=host["patch_utilisation"],
         )
         m["lr"] = next(v for k, v in m.items() if k.startswith("lr/"))
-        if step % self.log_every == 0 or step == self.total:
+        if metrics.is_logged(step, self.log_every, self.total):
             self.write(step, m)
             self.bar.set_postfix(loss=f"{m['loss']:.4f}", acc=f"{m['token_accuracy']:.3f}")
 
