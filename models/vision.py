@@ -140,6 +140,16 @@ class _Mlp(nn.Module):
         )(h)
 
 
+def _token_axes(segments: jax.Array) -> tuple[str, str]:
+    """Logical axes of a flattened patch activation `[N, D]` (or merged `[M, O]`) given its `segments` `[R, N/R]`.
+
+    Patches packed per row (R > 1) are row-major, so their flat axis is sharded with the rows over the batch axes
+    (each shard holds whole rows: `sharding.batch_shardings` makes R divide the batch shard count), and every device
+    runs the tower on its own rows only. One patch list of all images (R = 1) is replicated (`vit_tokens`).
+    """
+    return ("batch" if segments.shape[0] > 1 else "vit_tokens", "act_embed")
+
+
 class _Block(nn.Module):
     """Pre-norm ViT block: `x + attn(norm1(x))`, then `x + mlp(norm2(x))`."""
 
@@ -155,7 +165,7 @@ class _Block(nn.Module):
         attn = _Attention(attention_block=self.attention_block, name="attn", **kw)
         x = x + attn(layers.LayerNorm(eps, name="norm1")(x), cos, sin, segments)
         x = x + _Mlp(name="mlp", **kw)(layers.LayerNorm(eps, name="norm2")(x))
-        return nn.with_logical_constraint(x, ("vit_tokens", "act_embed"))
+        return nn.with_logical_constraint(x, _token_axes(segments))
 
 
 def _scan_body(block: _Block, carry: tuple[jax.Array, jax.Array], layer: jax.Array, cos, sin, segments, ds_layers):
@@ -194,14 +204,19 @@ class _PatchMerger(nn.Module):
             **kw,
         )(x)
         x = jax.nn.gelu(x, approximate=False)
-        x = nn.Dense(
+        return nn.Dense(
             c.out_hidden_size,
             kernel_init=_dense_init(("vit_mlp", "embed")),
             bias_init=_bias_init(("embed",)),
             name="fc2",
             **kw,
         )(x)
-        return nn.with_logical_constraint(x, ("vit_tokens", "act_embed"))
+
+
+def _row_segments(inputs: dict[str, jax.Array]) -> jax.Array:
+    """The patches' segment ids as rows `[R, N/R]`: one row for a single patch list, else one per packed row."""
+    segments = inputs["segment_ids"]
+    return segments[None] if segments.ndim == 1 else segments
 
 
 class VisionTower(nn.Module):
@@ -296,8 +311,7 @@ class VisionTower(nn.Module):
 
     def hidden_states(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
         """→ (last block output `[N, D]`, outputs of blocks `deepstack_visual_indexes` `[K, N, D]`)."""
-        segments = inputs["segment_ids"]
-        segments = segments[None] if segments.ndim == 1 else segments  # [R, N/R]; one row unless packed per row
+        segments = _row_segments(inputs)
         lead = inputs["segment_ids"].ndim
         flat = lambda a: a.reshape(-1, *a.shape[lead:])  # [R, P, ...] -> [R·P, ...]
         pixels = inputs["pixel_values"]  # [N, C*Tp*p*p] or [R, P, C*Tp*p*p]
@@ -308,14 +322,15 @@ class VisionTower(nn.Module):
         x = self.patch_embed(flat(pixels).astype(self._dtype))  # [N, D]
         taps = self.pos_embed(flat(inputs["pos_embed_index"]))  # [N, 4, D] float32
         pos = jnp.einsum("ntd,nt->nd", taps, flat(inputs["pos_embed_weight"]).astype(jnp.float32))
-        x = nn.with_logical_constraint(x + pos.astype(self._dtype), ("vit_tokens", "act_embed"))
+        x = nn.with_logical_constraint(x + pos.astype(self._dtype), _token_axes(segments))
         cos, sin = self._rope(flat(inputs["positions"]))
         return self._run_blocks(x, cos, sin, segments)
 
     def __call__(self, inputs: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
         """→ (final merger output `[M, O]`, DeepStack merger outputs `[K, M, O]`)."""
         x, ds = self.hidden_states(inputs)
-        merged = self.merger(x)
+        axes = _token_axes(_row_segments(inputs))
+        merged = nn.with_logical_constraint(self.merger(x), axes)
         if not self.config.vision.deepstack_visual_indexes:
             return merged, jnp.zeros((0, *merged.shape), merged.dtype)
-        return merged, self.deepstack_mergers(ds)
+        return merged, nn.with_logical_constraint(self.deepstack_mergers(ds), ("deepstack", *axes))

@@ -204,18 +204,42 @@ def test_packed_gradients_equal_one_by_one_unpacked_without_depth(rgb_case):
     assert_grads_close(grads, c.want_grads)
 
 
+def _vision_block_shardings(seen: list):
+    """Records the compiled sharding of every vision block's output `[N, D]` (both towers) into `seen`."""
+
+    def interceptor(next_fun, args, kwargs, context):
+        out = next_fun(*args, **kwargs)
+        if context.method_name == "__call__" and type(context.module).__name__ == "_Block":
+            jax.debug.inspect_array_sharding(out, callback=lambda s: seen.append(s.spec))
+        return out
+
+    return nn.intercept_methods(interceptor)
+
+
 def test_packed_grad_accumulation_on_an_8_device_mesh_equals_one_by_one_unpacked(depth_case):
+    """Traced under the mesh and the logical rules, as the train step is: the towers run on each shard's own rows
+    (their patch activations are sharded with the rows, not gathered onto every device), and the gradients are the
+    one-by-one unpacked ones."""
     c = depth_case
     rows = (slice(0, ROWS // 2), slice(ROWS // 2, ROWS))
     halves = [jax.tree.map(lambda x, s=s: x[s], c.packed).replace(positions=c.packed.positions[:, s]) for s in rows]
     mesh = sharding.make_mesh(data=4, fsdp=1, tensor=2)  # 4 rows per micro-batch over 4, heads over 2
     bsh = sharding.batch_shardings(stack(halves), mesh, stacked=True)
     replicated = NamedSharding(mesh, PartitionSpec())
-    fn = jax.jit(
-        st.accumulated_grads(c.fns, c.trainable, groups=sharding.batch_shard_count(mesh), chunk=CHUNK),
-        in_shardings=(jax.tree.map(lambda _: replicated, c.params), bsh),
-    )
-    grads, m = fn(c.params, stack(halves))
+    grads_fn = st.accumulated_grads(c.fns, c.trainable, groups=sharding.batch_shard_count(mesh), chunk=CHUNK)
+
+    def under_rules(params, batch):
+        with sharding.logical_rules(mesh):
+            return grads_fn(params, batch)
+
+    fn = jax.jit(under_rules, in_shardings=(jax.tree.map(lambda _: replicated, c.params), bsh))
+    seen: list = []
+    with _vision_block_shardings(seen):
+        compiled = fn.lower(c.params, stack(halves)).compile()
+    first = [spec[0] if len(spec) else None for spec in seen]  # the flat patch axis; P() when replicated
+    row_axes = [(a,) if isinstance(a, str) else tuple(a or ()) for a in first]
+    assert row_axes and all(axes == ("data",) for axes in row_axes), seen
+    grads, m = compiled(c.params, stack(halves))
     assert float(m["tokens"]) == float(c.want["tokens"])
     assert float(m["loss"]) == pytest.approx(float(c.want["loss"]), rel=1e-5)
     assert_grads_close(grads, c.want_grads)
