@@ -7,8 +7,10 @@ Functional API, every method a pure function of `(params, inputs)`:
     hidden = model.apply({"params": params}, batch)                 # [B, T, D], after the final norm
     logits = model.apply({"params": params}, hidden, method="logits")           # [..., V]
     cache = KVCache.init(config, batch_size=B, max_length=S)         # S >= prompt + new tokens
-    last, cache = model.apply({"params": params}, batch, cache, method="prefill")  # [B, V] logits at T-1
+    last, cache = model.apply({"params": params}, batch, cache, method="prefill")  # [V, B] logits at T-1
     last, cache = model.apply({"params": params}, tokens, positions, cache, method="decode_step")  # [B], [3, B]
+
+Generation's logits are vocabulary-major, `[V, B]` (`next_logits`).
 
 `batch` is a `models.batch.Batch`: `input_ids` [B, T], `attention_mask` [B, T] (segment ids; 0 = padding),
 `positions` [3, B, T] (from `input_pipeline.positions.rope_index`) and, when the batch has images, `rgb` (the dict of
@@ -282,20 +284,21 @@ class SpatialPointModel(nn.Module):
         return self.lm_head(hidden)
 
     def next_logits(self, hidden: Array) -> Array:
-        """The LM head at one position per row (generation): [B, D] → [B, V], the same as `logits`; tied, as
-        `language_model.attend_rows` (the table as the matmul's left operand)."""
+        """The LM head at one position per row (generation), vocabulary-major: [B, D] → [V, B], `logits` transposed;
+        tied, as `language_model.attend_vocab_major` (the head's fastest form on XLA:CPU; the greedy choice then
+        reduces over V in place)."""
         if self.config.tie_word_embeddings:
-            return self.language_model.attend_rows(hidden)
-        return self.lm_head(hidden)
+            return self.language_model.attend_vocab_major(hidden)
+        return self.lm_head(hidden).T
 
     def prefill(self, batch: Batch, cache: KVCache) -> tuple[Array, KVCache]:
-        """Runs the (left-padded) prompt into an empty `cache`; returns the last position's logits [B, V] and it."""
+        """Runs the (left-padded) prompt into an empty `cache`; returns the last position's logits [V, B] and it."""
         embeds, deepstack = self.embed(batch)
         hidden, cache = self.language_model(embeds, batch.positions, batch.attention_mask, deepstack, cache)
         return self.next_logits(hidden[:, -1]), cache
 
     def decode_step(self, tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
-        """One token per row: tokens [B], positions [3, B] → (logits [B, V], cache advanced by one slot).
+        """One token per row: tokens [B], positions [3, B] → (logits [V, B], cache advanced by one slot).
 
         The new token joins segment 1, so the prompt's real tokens must carry attention_mask 1 (no packing). With a
         per-layer cache (`KVCache.per_layer`) `language_model/layers` may be split (`text.split_layers`).

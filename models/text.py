@@ -250,15 +250,16 @@ class TextDecoder(nn.Module):
         """Tied LM head: [B, T, D] → [B, T, V] = h @ embedding.T."""
         return self.embed_tokens.attend(h)
 
-    def attend_rows(self, h: Array) -> Array:
-        """Tied LM head at one position per row: [B, D] → [B, V], computed as `(embedding @ h.T).T`.
+    def attend_vocab_major(self, h: Array) -> Array:
+        """Tied LM head at one position per row, vocabulary-major: [B, D] → [V, B] = `embedding @ h.T`.
 
-        Same products as `attend`; with the [V, D] table as the left operand XLA:CPU runs a matrix-vector product at
-        B = 1 (for `h @ embedding.T` it emits a loop over the transposed table), and a reduction over V of the
-        result (argmax) reads [V, B] with B contiguous.
+        Same products as `attend`, transposed. With the [V, D] table as the left operand and its [V, B] product left
+        as it is, XLA:CPU runs a matrix-vector product at B = 1 (for `h @ embedding.T` it emits a loop over the
+        transposed table) and its fast matrix product at B = 4-16; asked for [B, V], it folds the transpose into
+        the product and picks a slower kernel (docs/performance.md, decode).
         """
         dtype = _dtype(self.config)
-        return jnp.dot(self.embed_tokens.embedding.astype(dtype), h.astype(dtype).T).T
+        return jnp.dot(self.embed_tokens.embedding.astype(dtype), h.astype(dtype).T)
 
     def __call__(
         self,

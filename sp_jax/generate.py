@@ -72,20 +72,21 @@ def filter_logits(logits: Array, sampling: SamplingConfig) -> Array:
 
 
 def greedy_token(logits: Array) -> Array:
-    """`jnp.argmax(logits, axis=-1)` [B, V] → [B] int32 (the first maximum; the first NaN if a row has one), as a
-    max and a min over V: two plain reductions that XLA:CPU vectorises, where argmax's (value, index) reduction
-    runs an order of magnitude slower over a 151936-word vocabulary."""
-    top = jnp.max(logits, axis=-1, keepdims=True)
-    ids = jax.lax.broadcasted_iota(jnp.int32, logits.shape, logits.ndim - 1)
+    """`jnp.argmax(logits, axis=0)` of vocabulary-major logits [V, B] → [B] int32 (the first maximum; the first NaN
+    if a column has one), as a max and a min over V: two plain reductions that XLA:CPU vectorises, where argmax's
+    (value, index) reduction runs an order of magnitude slower over a 151936-word vocabulary."""
+    top = jnp.max(logits, axis=0, keepdims=True)
+    ids = jax.lax.broadcasted_iota(jnp.int32, logits.shape, 0)
     hit = (logits == top) | jnp.isnan(logits)
-    return jnp.min(jnp.where(hit, ids, logits.shape[-1]), axis=-1)
+    return jnp.min(jnp.where(hit, ids, logits.shape[0]), axis=0)
 
 
 def next_token(logits: Array, sampling: SamplingConfig, rng: Array) -> Array:
-    """logits [B, V] → token ids [B] int32 (argmax, or a draw from the filtered distribution)."""
+    """Vocabulary-major logits [V, B] (as the model's `next_logits` gives them) → token ids [B] int32 (argmax, or a
+    draw from the filtered distribution)."""
     if not sampling.do_sample:
         return greedy_token(logits)
-    return jax.random.categorical(rng, filter_logits(logits, sampling), axis=-1).astype(jnp.int32)
+    return jax.random.categorical(rng, filter_logits(logits.T, sampling), axis=-1).astype(jnp.int32)
 
 
 StepFn = Callable[[Array, Array, Any], tuple[Array, Any]]
@@ -107,9 +108,9 @@ def decode_loop(
     """The decode `while_loop` after a prefill.
 
     Args:
-      step: `(tokens [B] int32, positions [B] int32, cache) -> (logits [B, V], cache)`: one decoding step at the given
-        (1D, broadcast over the three M-RoPE axes) positions.
-      first_logits: [B, V] logits at the last prompt token (from the prefill).
+      step: `(tokens [B] int32, positions [B] int32, cache) -> (logits [V, B], cache)`: one decoding step at the given
+        (1D, broadcast over the three M-RoPE axes) positions; logits vocabulary-major, as the model's `next_logits`.
+      first_logits: [V, B] logits at the last prompt token (from the prefill).
       cache: the KV cache after the prefill, with room for `max_new_tokens - 1` more tokens.
       next_positions: [B] position of the first new token (`len_b + delta_b`).
       rng: PRNG key (unused when greedy).
@@ -121,7 +122,7 @@ def decode_loop(
        steps), and with `log_probs` a third array [B, max_new_tokens] float32: `log_softmax(logits)` of each
        chosen token before temperature and filtering, 0 where `tokens` holds padding.
     """
-    b = first_logits.shape[0]
+    b = first_logits.shape[1]
     eos = jnp.asarray(list(eos_ids), jnp.int32)
 
     def choose(logits: Array, done: Array, key: Array) -> tuple[Array, Array, Array | None]:
@@ -129,7 +130,7 @@ def decode_loop(
         tok = jnp.where(done, jnp.int32(pad_id), tok)
         logp = None
         if log_probs:  # traced only when asked for: the default loop is unchanged
-            logp = jnp.take_along_axis(jax.nn.log_softmax(logits.astype(jnp.float32)), tok[:, None], axis=-1)[:, 0]
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits.astype(jnp.float32), axis=0), tok[None], axis=0)[0]
             logp = jnp.where(done, 0.0, logp)
         return tok, done | jnp.isin(tok, eos), logp
 

@@ -56,7 +56,7 @@ def test_top_p_keeps_the_smallest_nucleus():
 
 
 def test_sampling_is_seeded_and_respects_the_support():
-    logits = jnp.tile(jnp.log(jnp.array([0.4, 0.3, 0.2, 0.1])), (4000, 1))
+    logits = jnp.tile(jnp.log(jnp.array([0.4, 0.3, 0.2, 0.1])), (4000, 1)).T  # [V, B], as the model gives them
     s = gen.SamplingConfig(do_sample=True, top_k=2)
     a = np.asarray(gen.next_token(logits, s, jax.random.key(1)))
     b = np.asarray(gen.next_token(logits, s, jax.random.key(1)))
@@ -65,7 +65,7 @@ def test_sampling_is_seeded_and_respects_the_support():
     assert (a != c).any()
     assert set(np.unique(a).tolist()) == {0, 1}
     assert abs((a == 0).mean() - 0.4 / 0.7) < 0.03  # renormalised over the top-2
-    greedy = gen.next_token(logits[:3], gen.SamplingConfig(), jax.random.key(0))
+    greedy = gen.next_token(logits[:, :3], gen.SamplingConfig(), jax.random.key(0))
     np.testing.assert_array_equal(greedy, [0, 0, 0])
 
 
@@ -83,7 +83,7 @@ def test_decode_loop_stops_per_row_and_early():
     vocab = 12
 
     def step(tok, pos, calls):
-        return jax.nn.one_hot((pos + 1) % vocab, vocab) * 10.0, calls + 1
+        return jax.nn.one_hot((pos + 1) % vocab, vocab).T * 10.0, calls + 1  # [V, B]
 
     @jax.jit
     def run(first):
@@ -99,17 +99,17 @@ def test_decode_loop_stops_per_row_and_early():
             sampling=gen.SamplingConfig(),
         )
 
-    tokens, steps = run(jax.nn.one_hot(jnp.array([5, 7]), vocab))
+    tokens, steps = run(jax.nn.one_hot(jnp.array([5, 7]), vocab).T)
     # row 0: first token 5, then positions 3, 4, ... give 4, 5, ..., 9 (eos); row 1: 7, then 11 (eos), then pads.
     np.testing.assert_array_equal(tokens, [[5, 4, 5, 6, 7, 8, 9, 0], [7, 11, 0, 0, 0, 0, 0, 0]])
     assert int(steps) == 7  # stopped early: 7 of 8 columns (the prefill's token + 6 steps)
 
 
 def test_decode_loop_runs_to_max_new_tokens():
-    step = lambda tok, pos, cache: (jax.nn.one_hot(jnp.zeros_like(tok), 4), cache)
+    step = lambda tok, pos, cache: (jax.nn.one_hot(jnp.zeros_like(tok), 4).T, cache)
     tokens, steps = gen.decode_loop(
         step,
-        jnp.zeros((1, 4)),
+        jnp.zeros((4, 1)),
         None,
         jnp.array([0]),
         jax.random.key(0),
@@ -131,7 +131,7 @@ def test_greedy_token_is_argmax_first_maximum_and_nan():
     logits[3, [5, 600]] = np.nan  # a NaN wins, the first one
     logits[4, 0] = np.inf
     logits[5, [3, 8]] = -np.inf
-    got = np.asarray(jax.jit(gen.greedy_token)(jnp.asarray(logits)))
+    got = np.asarray(jax.jit(gen.greedy_token)(jnp.asarray(logits.T)))  # vocabulary-major [V, B]
     np.testing.assert_array_equal(got, np.asarray(jnp.argmax(jnp.asarray(logits), axis=-1)))
     np.testing.assert_array_equal(got[:5], [got[0], 17, 0, 5, 0])
     assert got.dtype == np.int32

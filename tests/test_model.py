@@ -176,7 +176,7 @@ def test_prefill_and_decode_steps_equal_the_full_forward(references):
     step = jax.jit(lambda p, t, pos, c: model.apply({"params": p}, t, pos, c, method="decode_step"))
     cache = KVCache.init(config, batch_size=2, max_length=batch.input_ids.shape[1] + 4)
     last, cache = prefill(params, prompt, cache)
-    got = [np.asarray(last)]
+    got = [np.asarray(last).T]  # generation's logits are vocabulary-major [V, B]
     n_real = batch.attention_mask[:, :-new].sum(1)
     for i in range(new):
         col = batch.input_ids.shape[1] - new + i
@@ -184,7 +184,7 @@ def test_prefill_and_decode_steps_equal_the_full_forward(references):
         positions = np.broadcast_to((n_real + i + deltas[:, 0]).astype(np.int32), (3, 2))
         np.testing.assert_array_equal(positions, batch.positions[:, :, col])
         last, cache = step(params, batch.input_ids[:, col], positions, cache)
-        got.append(np.asarray(last))
+        got.append(np.asarray(last).T)
     diff = np.abs(np.stack(got, 1) - full[:, -new - 1 :]).max()  # prefill's last column, then each decoded one
     print(f"prefill+decode vs full forward: max diff {diff:.2e}")
     assert diff < 1e-4
