@@ -113,6 +113,19 @@ def test_a_bench_smaller_than_one_batch_is_not_filled_up(bench_file):
     assert calls == [["t1", "t2", "a1", "a2"]]  # one program either way: no copies generated
 
 
+def test_a_last_partial_batch_is_filled_with_copies_whose_answers_are_dropped(bench_file):
+    queries = bench.load_bench(bench_file)
+    calls = []
+    generate = lambda qs: calls.append([q.id for q in qs]) or [f"{q.id}#{len(calls)}" for q in qs]
+    assert run_lib.generate_predictions(queries, generate, batch_size=3) == {
+        "t1": "t1#1",
+        "t2": "t2#1",
+        "a1": "a1#1",
+        "a2": "a2#2",
+    }
+    assert calls == [["t1", "t2", "a1"], ["a2", "a2", "a2"]]  # the full batches' shape: one compiled program
+
+
 def test_a_bench_generates_at_the_largest_shape_so_far(bench_file):
     """`sampler_generate_fn` pads each batch at least to the largest before it (one compiled program per bench): a
     short prompt after a long one gets the long one's shape; a longer one grows it. `request_batch` alone buckets."""

@@ -32,7 +32,7 @@ from sp_jax import points
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval.bench import Query
 from sp_jax.eval.metrics import QueryResult
-from sp_jax.eval.run import model_input
+from sp_jax.eval.run import filled, model_input
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.models import model as model_lib
 from sp_jax.models.adapter import build_model
@@ -59,7 +59,7 @@ def paired_batches(
 ) -> list[tuple[Batch, Batch]]:
     """(own, other) batches of `batch_size` queries: each query's reference answer with its own image (and depth),
     then with the image of `other_image_index`. Every image must have the processor's fixed size, so both batches
-    of a pair have identical token sequences. With `fill`, a last partial batch is filled up to `batch_size` rows
+    of a pair have identical token sequences. With `fill`, a last partial batch is `filled` up to `batch_size` rows
     with copies of its last query whose loss mask is zero: every batch has one shape and the copies add to no loss."""
     if processor_config.image_size is None:
         raise ValueError("processor_config.image_size: image dependence needs one fixed image size")
@@ -84,7 +84,7 @@ def paired_batches(
         idx = list(range(start, min(start + batch_size, len(queries))))
         real = len(idx)
         if fill:
-            idx += idx[-1:] * (batch_size - real)
+            idx = filled(idx, batch_size)
         own = collate([request(i, i) for i in idx], real)
         pairs.append((own, collate([request(i, others[i]) for i in idx], real)))
     return pairs

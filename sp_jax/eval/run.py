@@ -77,19 +77,25 @@ def model_generate_fn(
     return sampler_generate_fn(sampler, sampling, max_new_tokens, seed)
 
 
+def filled(rows: Sequence[Any], size: int) -> list[Any]:
+    """A last partial batch's `rows` followed by copies of its last row up to `size`: the batch gets the full batches'
+    shape, so their compiled program is reused instead of a second one compiled for the rest (on an accelerator,
+    minutes for a large model). Whoever fills a batch drops the copies' results."""
+    return list(rows) + [rows[-1]] * (size - len(rows))
+
+
 def generate_predictions(queries: Sequence[Query], generate_fn: GenerateFn, batch_size: int) -> dict[str, str]:
     """`{id: text}` for every query, `batch_size` queries per call, with a progress bar.
 
-    A last partial batch after full ones is filled up with copies of its last query (their answers are dropped), so
-    that a compiled generation program of the full batch is reused instead of a second one compiled for the rest (on
-    an accelerator, minutes for a large model). Greedy answers do not depend on the batch's other rows."""
+    A last partial batch after full ones is `filled` with copies of its last query (their answers are dropped).
+    Greedy answers do not depend on the batch's other rows."""
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     out: dict[str, str] = {}
     with tqdm(total=len(queries), desc="generate", unit="query") as bar:
         for start in range(0, len(queries), batch_size):
             batch = list(queries[start : start + batch_size])
-            padded = batch + [batch[-1]] * (batch_size - len(batch)) if start else batch
+            padded = filled(batch, batch_size) if start else batch
             texts = generate_fn(padded)
             if len(texts) != len(padded) or not all(isinstance(t, str) for t in texts):
                 raise RuntimeError(f"generate_fn returned {len(texts)} values for {len(padded)} queries (need strings)")
