@@ -62,7 +62,27 @@ def test_gap_is_zero_for_a_blind_model_and_not_for_a_seeing_one(bench, model):
     assert seeing["tokens"] == blind["tokens"] > 0 and seeing["queries"] == len(bench)
     assert "gap +0.00000" in grounding.summary(blind)
     # 15 queries in batches of 4: the last one filled, so both calls ran one compiled program
-    assert grounding._loss_sums_fn(cfg, 64)._cache_size() == 1
+    assert grounding._loss_sums_fn(cfg, 64, None)._cache_size() == 1
+
+
+def test_held_out_of_sharded_params_runs_on_their_mesh_and_equals_one_device(bench, model):
+    """A training state's parameters (sharded fsdp 4 x tensor 2) are evaluated on their mesh, under its logical rules
+    (the models' activation constraints in the traced program), with the one-device numbers."""
+    cfg, params = model
+    proc = ProcessorConfig(image_size=(SIZE, SIZE), max_length=192)
+    held_out = grounding.HeldOut(cfg, bench, proc, batch_size=4)
+    want = held_out(params)
+    mesh = sharding.make_mesh(data=1, fsdp=4, tensor=2)
+    abstract = jax.eval_shape(lambda: model_lib.init_params(cfg, jax.random.key(0)))
+    placed = jax.device_put(params, sharding.param_shardings(abstract, mesh))
+    assert grounding.params_mesh(placed) == mesh and grounding.params_mesh(params) is None
+    got = held_out(placed)
+    assert got.keys() == want.keys()
+    for key in want:  # the gap is a difference of two losses near 2: their rounding, not relative to it
+        assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-5 if key == "gap" else 0), key
+    own = held_out._placed[mesh][0][0]
+    assert own.input_ids.sharding.spec[0] == ("data", "fsdp")
+    assert "sharding_constraint" in grounding._loss_sums_fn(cfg, 64, mesh).lower(placed, own).as_text()
 
 
 def test_a_filled_last_batch_adds_nothing(bench, model):

@@ -27,8 +27,9 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
 
-from sp_jax import points
+from sp_jax import points, sharding
 from sp_jax.eval import bench as bench_lib
 from sp_jax.eval.bench import Query
 from sp_jax.eval.metrics import QueryResult
@@ -91,15 +92,33 @@ def paired_batches(
 
 
 @functools.cache
-def _loss_sums_fn(model_config: Any, logits_chunk: int) -> Callable[[Any, Batch], tuple[jax.Array, dict]]:
+def _loss_sums_fn(
+    model_config: Any, logits_chunk: int, mesh: Mesh | None = None
+) -> Callable[[Any, Batch], tuple[jax.Array, dict]]:
+    """The jitted teacher-forced loss sums. On a mesh it is traced under the logical-axis rules, as the train step
+    is (the models' activation constraints act), with the supervised rows gathered within each batch shard."""
     fns = build_model(model_config)
-    return jax.jit(lambda p, b: loss_sums(fns, p, b, groups=1, chunk=logits_chunk))
+    groups = 1 if mesh is None else sharding.batch_shard_count(mesh)
+
+    def sums(params: Any, batch: Batch) -> tuple[jax.Array, dict]:
+        with sharding.logical_rules(mesh):
+            return loss_sums(fns, params, batch, groups=groups, chunk=logits_chunk)
+
+    return jax.jit(sums)
+
+
+def params_mesh(params: Any) -> Mesh | None:
+    """The mesh the parameters are sharded over (None for host arrays or single-device placement)."""
+    placement = getattr(jax.tree.leaves(params)[0], "sharding", None)
+    return placement.mesh if isinstance(placement, NamedSharding) and placement.mesh.size > 1 else None
 
 
 class HeldOut:
     """Teacher-forced answer loss of fixed queries with own vs other images, for any parameters. The batches are
     built once (`paired_batches`, filled: every batch `batch_size` rows), and one jitted program per (model config,
-    chunk) serves every `HeldOut` of that model: the demo's learning curves and its final evaluation compile it once."""
+    chunk, mesh) serves every `HeldOut` of that model: the demo's learning curves and its final evaluation compile it
+    once. Parameters sharded over a mesh (a training state's) are evaluated there: the batches split over its batch
+    axes (`batch_size` must divide them) and the loss traced under its logical rules (`_loss_sums_fn`)."""
 
     def __init__(
         self,
@@ -110,17 +129,25 @@ class HeldOut:
         logits_chunk: int = 64,
     ):
         self.pairs = paired_batches(model_config, queries, processor_config, batch_size, fill=True)
-        self._sums = _loss_sums_fn(model_config, logits_chunk)
+        self._model_config, self._logits_chunk = model_config, logits_chunk
+        self._placed: dict[Mesh, list[tuple[Batch, Batch]]] = {}
 
     def __call__(self, params: Any) -> dict[str, float]:
         """own_ce / other_ce (nats per answer token), gap = other - own, token_accuracy (own images), tokens."""
+        mesh = params_mesh(params)
+        sums = _loss_sums_fn(self._model_config, self._logits_chunk, mesh)
+        pairs = self.pairs
+        if mesh is not None:
+            if mesh not in self._placed:
+                self._placed[mesh] = [tuple(sharding.shard_batch(b, mesh) for b in pair) for pair in self.pairs]
+            pairs = self._placed[mesh]
         totals = {"own": 0.0, "other": 0.0, "correct": 0.0, "tokens": 0.0}
-        for own, other in self.pairs:
-            ce, aux = self._sums(params, own)
+        for own, other in pairs:
+            ce, aux = sums(params, own)
             totals["own"] += float(ce)
             totals["correct"] += float(aux["correct"])
             totals["tokens"] += float(aux["tokens"])
-            totals["other"] += float(self._sums(params, other)[0])
+            totals["other"] += float(sums(params, other)[0])
         n = totals["tokens"]
         own, other = totals["own"] / n, totals["other"] / n
         return {
