@@ -219,6 +219,13 @@ def batch_sharding(mesh: Mesh, ndim: int, batch_axis: int = 0) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(*spec))
 
 
+def params_mesh(params: Any) -> Mesh | None:
+    """The mesh a parameter tree is sharded over, from its first leaf (one layout places every leaf on one mesh);
+    None for host arrays or a one-device placement."""
+    placement = getattr(jax.tree.leaves(params)[0], "sharding", None)
+    return placement.mesh if isinstance(placement, NamedSharding) and placement.mesh.size > 1 else None
+
+
 def batch_shard_count(mesh: Mesh) -> int:
     """How many ways a batch is split: the size of the batch mesh axes `('data', 'fsdp')`."""
     return _axes_size(mesh, BATCH_AXES)

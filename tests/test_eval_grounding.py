@@ -75,7 +75,7 @@ def test_held_out_of_sharded_params_runs_on_their_mesh_and_equals_one_device(ben
     mesh = sharding.make_mesh(data=1, fsdp=4, tensor=2)
     abstract = jax.eval_shape(lambda: model_lib.init_params(cfg, jax.random.key(0)))
     placed = jax.device_put(params, sharding.param_shardings(abstract, mesh))
-    assert grounding.params_mesh(placed) == mesh and grounding.params_mesh(params) is None
+    assert sharding.params_mesh(placed) == mesh and sharding.params_mesh(params) is None
     got = held_out(placed)
     assert got.keys() == want.keys()
     for key in want:  # the gap is a difference of two losses near 2: their rounding, not relative to it

@@ -27,7 +27,7 @@ from typing import Any
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding
+from jax.sharding import Mesh
 
 from sp_jax import points, sharding
 from sp_jax.eval import bench as bench_lib
@@ -93,7 +93,7 @@ def paired_batches(
 
 @functools.cache
 def _loss_sums_fn(
-    model_config: Any, logits_chunk: int, mesh: Mesh | None = None
+    model_config: Any, logits_chunk: int, mesh: Mesh | None
 ) -> Callable[[Any, Batch], tuple[jax.Array, dict]]:
     """The jitted teacher-forced loss sums. On a mesh it is traced under the logical-axis rules, as the train step
     is (the models' activation constraints act), with the supervised rows gathered within each batch shard."""
@@ -107,18 +107,13 @@ def _loss_sums_fn(
     return jax.jit(sums)
 
 
-def params_mesh(params: Any) -> Mesh | None:
-    """The mesh the parameters are sharded over (None for host arrays or single-device placement)."""
-    placement = getattr(jax.tree.leaves(params)[0], "sharding", None)
-    return placement.mesh if isinstance(placement, NamedSharding) and placement.mesh.size > 1 else None
-
-
 class HeldOut:
     """Teacher-forced answer loss of fixed queries with own vs other images, for any parameters. The batches are
     built once (`paired_batches`, filled: every batch `batch_size` rows), and one jitted program per (model config,
     chunk, mesh) serves every `HeldOut` of that model: the demo's learning curves and its final evaluation compile it
     once. Parameters sharded over a mesh (a training state's) are evaluated there: the batches split over its batch
-    axes (`batch_size` must divide them) and the loss traced under its logical rules (`_loss_sums_fn`)."""
+    axes (`batch_size` must divide them) and the loss traced under its logical rules (`_loss_sums_fn`,
+    `sharding.params_mesh`)."""
 
     def __init__(
         self,
@@ -134,7 +129,7 @@ class HeldOut:
 
     def __call__(self, params: Any) -> dict[str, float]:
         """own_ce / other_ce (nats per answer token), gap = other - own, token_accuracy (own images), tokens."""
-        mesh = params_mesh(params)
+        mesh = sharding.params_mesh(params)
         sums = _loss_sums_fn(self._model_config, self._logits_chunk, mesh)
         pairs = self.pairs
         if mesh is not None:
