@@ -63,6 +63,7 @@ class ModelFns:
     hidden: Callable[[Any, Batch], jax.Array]  # (params, micro-batch) -> final-normed hidden states [B, T, H]
     head: Callable[[Any], Any]  # params -> the subtree the LM head reads (only it enters the chunked loss)
     logits: Callable[[Any, jax.Array], jax.Array]  # (head subtree, hidden [..., H]) -> logits [..., V]
+    head_axes: Any = None  # logical axes of the `head` subtree's leaves, "vocab" among them (None: not known)
     check_batch: Callable[[Batch], None] = _no_check  # host-side consistency check of one micro-batch
     vocab: VocabRows | None = None  # `head`/`logits` cover only these rows (None: the whole vocabulary)
     keep_vocab: Callable[[Any], Any] = lambda params: params  # params -> params with the rows outside `vocab` tied
@@ -77,6 +78,7 @@ def build_model(config: ModelConfig, vocab_ids: np.ndarray | None = None) -> Mod
         hidden=lambda p, b: module.apply({"params": p}, b),
         head=lambda p: model_lib.lm_head_params(config, p),
         logits=lambda head, h: module.apply({"params": head}, h, method="logits"),
+        head_axes=model_lib.lm_head_axes(config),
         check_batch=lambda b: model_lib.check_batch(b, config),
     )
     if vocab_ids is None:

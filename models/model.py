@@ -178,6 +178,13 @@ def lm_head_params(config: ModelConfig, params: dict[str, Any]) -> dict[str, Any
     return {"lm_head": params["lm_head"]}
 
 
+def lm_head_axes(config: ModelConfig) -> dict[str, Any]:
+    """The logical axes of `lm_head_params`' leaves (and of a head cut by `lm_head_rows`, the same tree)."""
+    if config.tie_word_embeddings:
+        return {"language_model": {"embed_tokens": {"embedding": ("vocab", "embed")}}}
+    return {"lm_head": {"kernel": ("embed", "vocab")}}
+
+
 def _head_table(config: ModelConfig) -> tuple[tuple[str, ...], int]:
     """Path of the LM head's vocabulary table and its vocabulary axis: `embedding` [V, D] when tied, `kernel` [D, V]."""
     if config.tie_word_embeddings:

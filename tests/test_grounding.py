@@ -132,10 +132,12 @@ def train_and_score(
     task: Task | None = None,
     lr: float = LR,
     batch: int = BATCH,
+    b2: float = 0.999,
 ) -> dict[str, float]:
     """Train on the task (default `make_task(seed)`) from a random init (seed), then score on held-out frames:
     image-dependence gap and the fraction of greedy answers inside the square. `image_features=False` zeroes and
-    freezes the mergers' outputs. (experiments/grounding_lab/ trains other tasks through `task`, `lr`, `batch`.)"""
+    freezes the mergers' outputs. (experiments/grounding_lab/ trains other tasks through `task`, `lr`, `batch` and
+    AdamW's `b2`.)"""
     task = make_task(seed) if task is None else task
     cfg = task.model_config
     model = build_model(cfg)
@@ -145,9 +147,7 @@ def train_and_score(
             ("visual/(merger|deepstack_mergers)/fc2/.*", None),
             ("(?!visual/(merger|deepstack_mergers)/fc2/).*", {"name": "all"}),
         ]
-    settings = dict(
-        lr=lr, warmup_frac=0.05, end_lr_frac=0.0, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.0, clip_norm=1.0
-    )
+    settings = dict(lr=lr, warmup_frac=0.05, end_lr_frac=0.0, b1=0.9, b2=b2, eps=1e-8, weight_decay=0.0, clip_norm=1.0)
     mesh = sharding.make_mesh(data=1, fsdp=1, tensor=1, devices=jax.devices()[:1])
     layout = train_state.state_layout(model.init, mesh, settings, rules, steps, seed)
     params = train_state.random_params(layout, model.init, seed)

@@ -3,6 +3,8 @@ activation sharding: the compiled train step on fsdp 4 x tensor 2 lays its named
 
 from __future__ import annotations
 
+import re
+
 import flax.linen as nn
 import jax
 import numpy as np
@@ -169,6 +171,51 @@ def _spec_of(spec: PartitionSpec, ndim: int, mesh, keep_trivial: bool = False) -
     return tuple(tuple(a for a in dim if keep_trivial or mesh.shape[a] > 1) for dim in axes)
 
 
+COLLECTIVES = ("all-reduce", "reduce-scatter", "all-gather", "all-to-all", "collective-permute")
+
+
+def _head_loop_collectives(hlo: str) -> list[list[tuple[int, ...]]]:
+    """For each while loop of a compiled module whose own body (its fusions and calls, not nested loops) runs the LM
+    head (a dot from `SpatialPointModel.logits`): the shapes of the arrays its collectives produce."""
+    computations, name = {}, None
+    for line in hlo.splitlines():
+        if line and not line.startswith(" ") and line.rstrip().endswith("{"):
+            name = line.split()[1 if line.startswith("ENTRY") else 0].lstrip("%")
+            computations[name] = []
+        elif name is not None:
+            computations[name].append(line)
+
+    def own(comp: str) -> list[str]:
+        """The lines of `comp` and of the computations it calls, except the bodies / conditions of its loops."""
+        lines, todo, seen = [], [comp], set()
+        while todo:
+            c = todo.pop()
+            if c in seen or c not in computations:
+                continue
+            seen.add(c)
+            lines += computations[c]
+            for line in computations[c]:
+                for group in re.findall(r"(?:calls|to_apply|branch_computations)=\{?([%\w.\-, ]+)", line):
+                    todo += [n.strip().lstrip("%") for n in group.split(",")]
+        return lines
+
+    found = []
+    for lines in computations.values():
+        for line in lines:
+            body = re.search(r" while\(.*body=%([\w.\-]+)", line)
+            if body and any(" dot(" in x and "SpatialPointModel.logits" in x for x in own(body.group(1))):
+                moved = []
+                for x in own(body.group(1)):
+                    op = next((k for k in COLLECTIVES if f" {k}(" in x or f" {k}-start(" in x), None)
+                    if op:
+                        result = x.split("=", 1)[1].split(f" {op}")[0]
+                        moved += [
+                            tuple(int(d) for d in dims.split(",") if d) for dims in re.findall(r"\[([\d,]*)\]", result)
+                        ]
+                found.append(moved)
+    return found
+
+
 def _capture_activations(seen: dict):
     """A flax method interceptor recording the shape and the compiled sharding of the named intermediates (via
     `jax.debug.inspect_array_sharding`, which reports the partitioner's choice for that value)."""
@@ -205,8 +252,8 @@ def _train_setup(config, mesh, batch: Batch, state: state_lib.TrainState | None 
 
 def test_train_step_activations_follow_the_rules_and_match_unsharded():
     """fsdp 4 x tensor 2: the compiled step's named activations are sharded as the rules table resolves their logical
-    axes (batch over fsdp, heads over tensor), the traced program carries the constraints, and the loss and updated
-    parameters equal a one-device run."""
+    axes (batch over fsdp, heads over tensor), the traced program carries the constraints, the LM head's chunk loop
+    runs without collectives, and the loss and updated parameters equal a one-device run."""
     config = tiny_config()
     batch = _text_batch(b=4, t=12)
     targets = np.roll(batch.input_ids, -1, axis=1)
@@ -239,6 +286,12 @@ def test_train_step_activations_follow_the_rules_and_match_unsharded():
         assert "sharding_constraint %" in text and f"[{constraint}]>" in text, (name, constraint)
     assert compiled["o_proj input"] == (("fsdp",), (), ("tensor",), ())
     assert compiled["decoder layer output"] == (("fsdp",), (), ())
+    # The LM head's chunk loop works on each shard's own rows against the gathered table (sp_jax/train/loss.py):
+    # across `tensor` it reduces per-row values ([chunk] log-sum-exp terms, [chunk, D] row gradients), and nothing
+    # vocabulary-sized (logits, their gradient, the head gradient) moves between devices per chunk.
+    (moved,) = _head_loop_collectives(sharded_step.as_text())
+    vocab_sizes = {config.text.vocab_size, config.text.vocab_size // mesh.shape["tensor"]}
+    assert moved and not [shape for shape in moved if vocab_sizes & set(shape)], moved
 
     got_state, got = sharded_step(state, stacked)
     np.testing.assert_allclose(float(got["loss"]), float(want["loss"]), rtol=1e-6)

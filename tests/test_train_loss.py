@@ -39,7 +39,7 @@ def reference(w, hidden, mask, targets):
 
 def chunked(w, hidden, mask, targets, groups, chunk):
     rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups, chunk)
-    return loss.chunked_cross_entropy(logits_fn, chunk, 0, {"w": w}, rows, t, weights, counts)
+    return loss.chunked_cross_entropy(logits_fn, chunk, 0, None, {"w": w}, rows, t, weights, counts)
 
 
 def test_supervised_rows_gathers_each_group_in_order(inputs):
@@ -84,9 +84,11 @@ def test_chunks_holding_only_padding_are_never_computed(inputs):
     rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups=1, chunk=4)
     assert int(counts[0]) == 14  # 4 chunks used out of 10
     poisoned = rows.at[:, 16:].set(jnp.nan)  # a computed chunk would turn the sums (and gradients) into NaN
-    ce, _ = loss.chunked_cross_entropy(logits_fn, 4, 0, {"w": w}, poisoned, t, weights, counts)
+    ce, _ = loss.chunked_cross_entropy(logits_fn, 4, 0, None, {"w": w}, poisoned, t, weights, counts)
     assert float(ce) == pytest.approx(float(reference(w, hidden, mask, targets)[0]), rel=1e-6)
-    g = jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 4, 0, {"w": w}, r, t, weights, counts)[0])(poisoned)
+    g = jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 4, 0, None, {"w": w}, r, t, weights, counts)[0])(
+        poisoned
+    )
     assert np.isfinite(np.asarray(g)).all() and not np.any(g[:, 14:])
 
 
@@ -102,9 +104,9 @@ def test_rows_not_a_multiple_of_the_chunk_are_refused(inputs):
     hidden, w, mask, targets = inputs
     rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups=2, chunk=4)  # N = 20 rows
     with pytest.raises(ValueError, match="20 rows per shard group are not a multiple of the chunk 3"):
-        loss.chunked_cross_entropy(logits_fn, 3, 0, {"w": w}, rows, t, weights, counts)
+        loss.chunked_cross_entropy(logits_fn, 3, 0, None, {"w": w}, rows, t, weights, counts)
     with pytest.raises(ValueError, match="not a multiple of the chunk 3"):  # the gradient path checks too
-        jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, 0, {"w": w}, r, t, weights, counts)[0])(rows)
+        jax.grad(lambda r: loss.chunked_cross_entropy(logits_fn, 3, 0, None, {"w": w}, r, t, weights, counts)[0])(rows)
 
 
 def test_bf16_hidden_states_get_bf16_gradients_through_a_bf16_model(inputs):
@@ -144,7 +146,7 @@ def test_tied_absent_rows_give_the_full_vocabulary_loss(inputs):
     def cut(kept, shared, h):
         rows, t, weights, counts = loss.supervised_rows(h, mask, jnp.asarray(lookup)[targets], 2, 3)
         head = {"w": jnp.concatenate([kept, shared[None]])}
-        return loss.chunked_cross_entropy(logits_fn, 3, len(absent), head, rows, t, weights, counts)
+        return loss.chunked_cross_entropy(logits_fn, 3, len(absent), None, head, rows, t, weights, counts)
 
     ce, correct = cut(kept, shared, hidden)
     ref_ce, ref_correct = reference(full_table(kept, shared), hidden, mask, targets)

@@ -33,7 +33,8 @@ COLOURS = {"red": (220, 30, 30), "green": (30, 200, 30), "blue": (30, 30, 220)}
 
 def scenes(colours: int, named: bool, single: float) -> task_lib.Scenes:
     """Frames with `colours` non-overlapping squares (red, green, blue). The target is red unless `named` (then a
-    random one, named in the question); a fraction `single` of the frames shows the target alone."""
+    random one, named in the question); a fraction `single` of the training frames shows the target alone (the
+    held-out frames always show all `colours`)."""
 
     def make(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, list[str]]:
         rng = np.random.default_rng(seed)
@@ -41,7 +42,7 @@ def scenes(colours: int, named: bool, single: float) -> task_lib.Scenes:
         boxes, questions = [], []
         for i in range(n):
             target = int(rng.integers(colours)) if named else 0
-            alone = rng.random() < single
+            alone = rng.random() < single and i < task_lib.TRAIN  # the draw always made: the frames of single=0 stay
             placed: dict[int, tuple[int, int, int]] = {}
             for k in [target] if alone else range(colours):
                 for _ in range(100):  # rejection sampling of a free spot
@@ -65,12 +66,14 @@ def question_first_prompt(self: processor_lib.Processor, instruction: str) -> st
     return self.tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
 
 
-def demo_of_width(width: int):
-    """The demo's model shape (4 text layers, DeepStack 0 and 1) at another `tiny_model` width."""
+def demo_of_width(width: int, tied: bool = True):
+    """The demo's model shape (4 text layers, DeepStack 0 and 1) at another `tiny_model` width, its embedding tied
+    to the LM head or not."""
 
     def get_config(arg: str | None = None):
         c = demo_config.get_config(arg)
         c.model.update(common.tiny_model(width=width, vision_layers=2, text_layers=4, deepstack=(0, 1)))
+        c.model.tie_word_embeddings = tied
         return c
 
     return get_config
@@ -82,7 +85,7 @@ def main() -> None:
     p.add_argument("--model", choices=["mini", "demo"], default="mini", help="the test's mini model or the demo's size")
     p.add_argument("--colours", type=int, default=1, choices=[1, 2, 3])
     p.add_argument("--named", action="store_true", help="the target's colour varies and the question names it")
-    p.add_argument("--single", type=float, default=0.0, help="fraction of frames that show the target alone")
+    p.add_argument("--single", type=float, default=0.0, help="fraction of training frames that show the target alone")
     p.add_argument("--square", type=int, nargs=2, default=list(task_lib.SQUARE), help="side range, pixels")
     p.add_argument("--steps", type=int, default=task_lib.STEPS)
     p.add_argument("--lr", type=float, default=task_lib.LR)
@@ -90,15 +93,17 @@ def main() -> None:
     p.add_argument("--width", type=int, default=64, help="--model demo: its tiny_model width (the demo's: 64)")
     p.add_argument("--train", type=int, default=task_lib.TRAIN, help="training frames (the held-out 64 are extra)")
     p.add_argument("--question-first", action="store_true", help="the instruction before the image in the prompt")
+    p.add_argument("--b2", type=float, default=0.999, help="AdamW's second-moment decay")
+    p.add_argument("--untied", action="store_true", help="--model demo: an LM head of its own, not the embedding")
     args = p.parse_args()
     if args.question_first:
         processor_lib.Processor.prompt_text = question_first_prompt
     task_lib.SQUARE, task_lib.TRAIN = tuple(args.square), args.train
-    get_config = demo_of_width(args.width) if args.model == "demo" else mini_config.get_config
+    get_config = demo_of_width(args.width, not args.untied) if args.model == "demo" else mini_config.get_config
     for seed in args.seeds:
         start = time.time()
         task = task_lib.make_task(seed, scenes(args.colours, args.named, args.single), get_config)
-        result = task_lib.train_and_score(seed, steps=args.steps, task=task, lr=args.lr, batch=args.batch)
+        result = task_lib.train_and_score(seed, steps=args.steps, task=task, lr=args.lr, batch=args.batch, b2=args.b2)
         print(
             json.dumps({"seed": seed, **{k: round(v, 4) for k, v in result.items()}, "s": round(time.time() - start)})
         )

@@ -9,7 +9,9 @@ With V = 151936 the LM head dominates a small model's step, and answers are shor
    needs (a `while` loop with a data-dependent trip count: no recompilation as answer lengths vary). Each chunk's
    gradient w.r.t. the hidden rows and the head weights is computed right there from `softmax - onehot`, so
    `[rows, V]` logits never exist for more than one chunk and the backward pass only scales the stored gradients
-   (the "fused linear cross-entropy" of Liger / vocab tiling in MaxText).
+   (the "fused linear cross-entropy" of Liger / vocab tiling in MaxText). Each shard group's chunk runs on its own
+   shard against the head gathered once before the loop, and every sum is carried per group and added up after
+   it: on a mesh nothing vocabulary-sized crosses devices per chunk.
 3. With a head cut to the rows a data set uses (`models.adapter.VocabRows`), the last column of the logits is the one
    logit of `absent` vocabulary rows tied to one shared row: it enters the log-sum-exp and the softmax `absent` times
    (as `logit + log(absent)`), the argmax of "correct" once.
@@ -23,13 +25,35 @@ import functools
 from collections.abc import Callable
 from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax.sharding import PartitionSpec
 
 from sp_jax.models.adapter import ModelFns
 from sp_jax.models.batch import Batch
 
 LogitsFn = Callable[[Any, jax.Array], jax.Array]  # (head params, hidden [G, C, H]) -> logits [G, C, V]
+HeadFn = Callable[[Any], Any]  # head params -> the same values in the form the chunk loop uses
+
+
+def _gathered_head(axes: Any, dtype: Any, head: Any) -> Any:
+    """The head cast to the compute `dtype` and gathered over the batch shards (its vocabulary axis over `tensor`):
+    every shard multiplies its own rows by the whole table, so the chunk loop moves no vocabulary-sized array
+    between devices. `axes`: the logical axes of `head`'s leaves ("vocab" among them); None leaves the layout to XLA.
+    """
+    head = jax.tree.map(lambda x: x.astype(dtype), head)
+    if axes is None:
+        return head
+    is_axes = lambda x: isinstance(x, tuple) and all(isinstance(a, str) for a in x)
+    layout = jax.tree.map(lambda a: tuple("act_vocab" if n == "vocab" else None for n in a), axes, is_leaf=is_axes)
+    return nn.with_logical_constraint(head, layout)
+
+
+def _per_group(tree: Any) -> Any:
+    """Arrays [G, ...] constrained with their groups over the batch axes (the other dimensions left to XLA)."""
+    spec = lambda x: ("batch", *[PartitionSpec.UNCONSTRAINED] * (x.ndim - 1))
+    return jax.tree.map(lambda x: nn.with_logical_constraint(x, spec(x)), tree)
 
 
 def supervised_rows(
@@ -60,6 +84,7 @@ def _chunk_loop(
     logits_fn: LogitsFn,
     chunk: int,
     absent: int,
+    prepare_head: HeadFn | None,
     head: Any,
     rows: jax.Array,
     targets: jax.Array,
@@ -69,14 +94,51 @@ def _chunk_loop(
     grad_rows: bool,
 ):
     """Sums of weighted cross-entropy and of weighted correct tokens over the used chunks; with `grad_*`, also the
-    gradients of the cross-entropy sum w.r.t. `head` and `rows` (None otherwise)."""
+    gradients of the cross-entropy sum w.r.t. `head` and `rows` (None otherwise).
+
+    Each chunk is computed per shard group (vmapped over G) and the loop carries every sum per group (`[G]`, the head
+    gradient `[G, ...]`), adding the groups up after it: a group's rows live on its batch shard, so on a mesh the
+    loop runs without communication and the head gradient is reduced across shards once, not once per chunk.
+    """
     n = rows.shape[1]
     if n % chunk:
         raise ValueError(f"{n} rows per shard group are not a multiple of the chunk {chunk}")
+    g = rows.shape[0]
     num_chunks = (jnp.max(counts, initial=0) + chunk - 1) // chunk  # data-dependent; padding-only chunks are skipped
-    zero = jnp.zeros((), jnp.float32)
-    d_head = jax.tree.map(jnp.zeros_like, head) if grad_head else None
+    zero = _per_group(jnp.zeros((g,), jnp.float32))
+    d_head = _per_group(jax.tree.map(lambda p: jnp.zeros((g, *p.shape), p.dtype), head)) if grad_head else None
     d_rows = jnp.zeros_like(rows) if grad_rows else None
+    # The arrays the loop multiplies by, made once before it; the gradient is accumulated in `head`'s own dtypes.
+    used = head if prepare_head is None else prepare_head(head)
+    group_logits = lambda hd, h: logits_fn(hd, h[None])[0]  # [C, H] -> [C, V]
+
+    def group_chunk(h: jax.Array, t: jax.Array, w: jax.Array):
+        """One group's chunk: rows h [C, H], targets t and weights w [C] -> (CE sum, correct sum, head gradient,
+        row gradient [C, H]); the gradients None unless asked for."""
+        if grad_head or grad_rows:
+            logits, vjp = jax.vjp(group_logits, used, h)
+        else:
+            logits = group_logits(used, h)
+        logits32 = logits.astype(jnp.float32)  # CE in fp32 even under bf16 compute
+        # One exp pass serves the log-sum-exp and the softmax; "correct" compares with the max the lse needs anyway
+        # (an argmax would be one more pass over [C, V]).
+        if absent:  # the last column stands for `absent` rows with that logit each; "correct" counts it once
+            best = jnp.max(logits32, axis=-1)
+            logits32 = logits32.at[:, -1].add(jnp.log(jnp.float32(absent)))
+        top = jnp.max(logits32, axis=-1, keepdims=True)
+        if not absent:
+            best = top[:, 0]
+        exp = jnp.exp(logits32 - top)
+        total = jnp.sum(exp, axis=-1, keepdims=True)
+        target_logit = jnp.take_along_axis(logits32, t[:, None], axis=-1)[:, 0]
+        ce = jnp.sum((top[:, 0] + jnp.log(total[:, 0]) - target_logit) * w)
+        correct = jnp.sum((target_logit >= best) * w)
+        if not (grad_head or grad_rows):
+            return ce, correct, None, None
+        # d CE / d logits = softmax - onehot(target), per row times its weight.
+        d_logits = (exp * (w[:, None] / total)).at[jnp.arange(chunk), t].add(-w)
+        g_head, g_rows = vjp(d_logits.astype(logits.dtype))
+        return ce, correct, g_head, g_rows
 
     def body(i, carry):
         ce_sum, correct_sum, d_head, d_rows = carry
@@ -84,44 +146,25 @@ def _chunk_loop(
         h_c = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1)  # [G, C, H]
         t_c = jax.lax.dynamic_slice_in_dim(targets, start, chunk, axis=1)  # [G, C]
         w_c = jax.lax.dynamic_slice_in_dim(weights, start, chunk, axis=1)  # [G, C]
-        if grad_head or grad_rows:
-            logits, vjp = jax.vjp(logits_fn, head, h_c)
-        else:
-            logits = logits_fn(head, h_c)
-        logits32 = logits.astype(jnp.float32)  # CE in fp32 even under bf16 compute
-        # One exp pass serves the log-sum-exp and the softmax; "correct" compares with the max the lse needs anyway
-        # (an argmax would be one more pass over [G, C, V]).
-        if absent:  # the last column stands for `absent` rows with that logit each; "correct" counts it once
-            best = jnp.max(logits32, axis=-1)
-            logits32 = logits32.at[..., -1].add(jnp.log(jnp.float32(absent)))
-        top = jnp.max(logits32, axis=-1, keepdims=True)
-        if not absent:
-            best = top[..., 0]
-        exp = jnp.exp(logits32 - top)
-        total = jnp.sum(exp, axis=-1, keepdims=True)
-        target_logit = jnp.take_along_axis(logits32, t_c[..., None], axis=-1)[..., 0]
-        ce_sum = ce_sum + jnp.sum((top[..., 0] + jnp.log(total[..., 0]) - target_logit) * w_c)
-        correct_sum = correct_sum + jnp.sum((target_logit >= best) * w_c)
-        if grad_head or grad_rows:
-            # d CE / d logits = softmax - onehot(target), per row times its weight.
-            d_logits = exp * (w_c[..., None] / total)
-            g, c = jnp.meshgrid(jnp.arange(t_c.shape[0]), jnp.arange(chunk), indexing="ij")
-            d_logits = d_logits.at[g, c, t_c].add(-w_c)
-            g_head, g_rows = vjp(d_logits.astype(logits.dtype))
-            if grad_head:
-                d_head = jax.tree.map(jnp.add, d_head, g_head)
-            if grad_rows:
-                d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), start, axis=1)
-        return ce_sum, correct_sum, d_head, d_rows
+        ce, correct, g_head, g_rows = _per_group(jax.vmap(group_chunk)(h_c, t_c, w_c))  # per group: [G, ...]
+        if grad_head:
+            d_head = _per_group(jax.tree.map(lambda d, u: d + u.astype(d.dtype), d_head, g_head))
+        if grad_rows:
+            d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), start, axis=1)
+        return _per_group(ce_sum + ce), _per_group(correct_sum + correct), d_head, d_rows
 
-    return jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
+    ce_sum, correct_sum, d_head, d_rows = jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
+    if grad_head:
+        d_head = jax.tree.map(lambda d: jnp.sum(d, axis=0), d_head)
+    return jnp.sum(ce_sum), jnp.sum(correct_sum), d_head, d_rows
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
 def chunked_cross_entropy(
     logits_fn: LogitsFn,
     chunk: int,
     absent: int,
+    prepare_head: HeadFn | None,
     head: Any,
     rows: jax.Array,
     targets: jax.Array,
@@ -132,16 +175,17 @@ def chunked_cross_entropy(
 
     rows [G, N, H] with each group's `counts[g]` used rows first (`supervised_rows`), targets / weights [G, N].
     `absent` > 0: the last column of `logits_fn`'s output is the logit of `absent` vocabulary rows tied to one row
-    (targets are never among them).
+    (targets are never among them). `prepare_head`: `head` -> what `logits_fn` is given instead, the same values
+    (cast to the compute dtype, laid out for the loop); None gives it `head`.
     Differentiable w.r.t. `head` and `rows` (the correct count has zero gradient).
     """
     ce_sum, correct_sum, _, _ = _chunk_loop(
-        logits_fn, chunk, absent, head, rows, targets, weights, counts, False, False
+        logits_fn, chunk, absent, prepare_head, head, rows, targets, weights, counts, False, False
     )
     return ce_sum, correct_sum
 
 
-def _forward(logits_fn, chunk, absent, head, rows, targets, weights, counts):
+def _forward(logits_fn, chunk, absent, prepare_head, head, rows, targets, weights, counts):
     # symbolic_zeros: each argument leaf arrives as CustomVJPPrimal(value, perturbed); unperturbed gradients are skipped
     is_primal = lambda x: isinstance(x, jax.custom_derivatives.CustomVJPPrimal)
     head_value = jax.tree.map(lambda p: p.value, head, is_leaf=is_primal)
@@ -150,6 +194,7 @@ def _forward(logits_fn, chunk, absent, head, rows, targets, weights, counts):
         logits_fn,
         chunk,
         absent,
+        prepare_head,
         head_value,
         rows.value,
         targets.value,
@@ -161,7 +206,7 @@ def _forward(logits_fn, chunk, absent, head, rows, targets, weights, counts):
     return (ce_sum, correct_sum), (d_head, d_rows, head_value)
 
 
-def _backward(logits_fn, chunk, absent, residuals, cotangents):
+def _backward(logits_fn, chunk, absent, prepare_head, residuals, cotangents):
     d_head, d_rows, head = residuals
     g = cotangents[0]  # the correct count is piecewise constant
     if isinstance(g, jax.custom_derivatives.SymbolicZero):
@@ -188,5 +233,17 @@ def loss_sums(fns: ModelFns, params: Any, batch: Batch, groups: int, chunk: int)
     if fns.vocab is not None:
         targets, absent = fns.vocab.index(targets), fns.vocab.absent
     rows, targets, weights, counts = supervised_rows(hidden, batch.loss_mask, targets, groups, chunk)
-    ce, correct = chunked_cross_entropy(fns.logits, chunk, absent, fns.head(params), rows, targets, weights, counts)
+    head = fns.head(params)
+    compute = jax.eval_shape(fns.logits, head, rows[:, :1]).dtype
+    ce, correct = chunked_cross_entropy(
+        fns.logits,
+        chunk,
+        absent,
+        functools.partial(_gathered_head, fns.head_axes, compute),
+        head,
+        rows,
+        targets,
+        weights,
+        counts,
+    )
     return ce, {"tokens": jnp.sum(weights), "correct": correct}
