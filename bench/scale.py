@@ -174,6 +174,8 @@ def main(argv: list[str] | None = None) -> None:
         accum, micro, seq_len, answer = 1, 8, 32, 8
         packed, image_hw, patches_per_row = False, (32, 32), 0
     else:
+        if not os.path.isdir(FOUR_B_DIR):
+            raise SystemExit(f"needs the Qwen3-VL-4B reference config at {os.path.normpath(FOUR_B_DIR)} (absent)")
         four_b = ModelConfig.from_json(FOUR_B_DIR)
         cfg = model_config_from(c)
         # The 4B architecture from the reference config.json, the runtime and depth switches from the recipe.

@@ -137,6 +137,15 @@ def test_scale_bench(capsys):
     assert r["tokens_per_step"] == 8 * 32 and positive(r["flops_per_token"])
 
 
+def test_scale_bench_without_the_4b_reference_says_so(tmp_path):
+    spec = importlib.util.spec_from_file_location("bench_scale", BENCH / "scale.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.FOUR_B_DIR = str(tmp_path / "absent")
+    with pytest.raises(SystemExit, match="needs the Qwen3-VL-4B reference config at .*absent"):
+        module.main(["--allow-busy", "--meshes", "fsdp8", "--remat", "full"])
+
+
 def test_packing_bench(capsys):
     """Packed native-resolution rows vs padding on the tiny data set: utilisations, rates and sample counts filled."""
     r = run_bench("packing", capsys)
