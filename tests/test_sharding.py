@@ -253,7 +253,7 @@ def _train_setup(config, mesh, batch: Batch, state: state_lib.TrainState | None 
 def test_train_step_activations_follow_the_rules_and_match_unsharded():
     """fsdp 4 x tensor 2: the compiled step's named activations are sharded as the rules table resolves their logical
     axes (batch over fsdp, heads over tensor), the traced program carries the constraints, the LM head's chunk loop
-    runs without collectives, and the loss and updated parameters equal a one-device run."""
+    moves nothing vocabulary-sized between devices, and the loss and updated parameters equal a one-device run."""
     config = tiny_config()
     batch = _text_batch(b=4, t=12)
     targets = np.roll(batch.input_ids, -1, axis=1)
