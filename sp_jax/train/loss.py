@@ -28,7 +28,6 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from jax.sharding import PartitionSpec
 
 from sp_jax.models.adapter import ModelFns
 from sp_jax.models.batch import Batch
@@ -48,12 +47,6 @@ def _gathered_head(axes: Any, dtype: Any, head: Any) -> Any:
     is_axes = lambda x: isinstance(x, tuple) and all(isinstance(a, str) for a in x)
     layout = jax.tree.map(lambda a: tuple("act_vocab" if n == "vocab" else None for n in a), axes, is_leaf=is_axes)
     return nn.with_logical_constraint(head, layout)
-
-
-def _per_group(tree: Any) -> Any:
-    """Arrays [G, ...] constrained with their groups over the batch axes (the other dimensions left to XLA)."""
-    spec = lambda x: ("batch", *[PartitionSpec.UNCONSTRAINED] * (x.ndim - 1))
-    return jax.tree.map(lambda x: nn.with_logical_constraint(x, spec(x)), tree)
 
 
 def supervised_rows(
@@ -105,8 +98,8 @@ def _chunk_loop(
         raise ValueError(f"{n} rows per shard group are not a multiple of the chunk {chunk}")
     g = rows.shape[0]
     num_chunks = (jnp.max(counts, initial=0) + chunk - 1) // chunk  # data-dependent; padding-only chunks are skipped
-    zero = _per_group(jnp.zeros((g,), jnp.float32))
-    d_head = _per_group(jax.tree.map(lambda p: jnp.zeros((g, *p.shape), p.dtype), head)) if grad_head else None
+    zero = jnp.zeros((g,), jnp.float32)
+    d_head = jax.tree.map(lambda p: jnp.zeros((g, *p.shape), p.dtype), head) if grad_head else None
     d_rows = jnp.zeros_like(rows) if grad_rows else None
     # The arrays the loop multiplies by, made once before it; the gradient is accumulated in `head`'s own dtypes.
     used = head if prepare_head is None else prepare_head(head)
@@ -146,12 +139,12 @@ def _chunk_loop(
         h_c = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1)  # [G, C, H]
         t_c = jax.lax.dynamic_slice_in_dim(targets, start, chunk, axis=1)  # [G, C]
         w_c = jax.lax.dynamic_slice_in_dim(weights, start, chunk, axis=1)  # [G, C]
-        ce, correct, g_head, g_rows = _per_group(jax.vmap(group_chunk)(h_c, t_c, w_c))  # per group: [G, ...]
+        ce, correct, g_head, g_rows = jax.vmap(group_chunk)(h_c, t_c, w_c)  # per group: [G, ...]
         if grad_head:
-            d_head = _per_group(jax.tree.map(lambda d, u: d + u.astype(d.dtype), d_head, g_head))
+            d_head = jax.tree.map(lambda d, u: d + u.astype(d.dtype), d_head, g_head)
         if grad_rows:
             d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), start, axis=1)
-        return _per_group(ce_sum + ce), _per_group(correct_sum + correct), d_head, d_rows
+        return ce_sum + ce, correct_sum + correct, d_head, d_rows
 
     ce_sum, correct_sum, d_head, d_rows = jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
     if grad_head:
