@@ -62,7 +62,7 @@ class ModelFns:
     init: Callable[[jax.Array], Any]  # rng -> boxed parameter tree (flax `Partitioned` leaves with logical axes)
     hidden: Callable[[Any, Batch], jax.Array]  # (params, micro-batch) -> final-normed hidden states [B, T, H]
     head: Callable[[Any], Any]  # params -> the subtree the LM head reads (only it enters the chunked loss)
-    logits: Callable[[Any, jax.Array], jax.Array]  # (head subtree, hidden [..., H]) -> logits [..., V]
+    vocab_major_logits: Callable[[Any, jax.Array], jax.Array]  # (head subtree, rows [C, H]) -> logits [V, C]
     head_axes: Any = None  # logical axes of the `head` subtree's leaves, "vocab" among them (None: not known)
     check_batch: Callable[[Batch], None] = _no_check  # host-side consistency check of one micro-batch
     vocab: VocabRows | None = None  # `head`/`logits` cover only these rows (None: the whole vocabulary)
@@ -77,7 +77,7 @@ def build_model(config: ModelConfig, vocab_ids: np.ndarray | None = None) -> Mod
         init=lambda rng: model_lib.init_params(config, rng),
         hidden=lambda p, b: module.apply({"params": p}, b),
         head=lambda p: model_lib.lm_head_params(config, p),
-        logits=lambda head, h: module.apply({"params": head}, h, method="logits"),
+        vocab_major_logits=lambda head, h: module.apply({"params": head}, h, method="vocab_major_logits"),
         head_axes=model_lib.lm_head_axes(config),
         check_batch=lambda b: model_lib.check_batch(b, config),
     )
@@ -91,7 +91,7 @@ def build_model(config: ModelConfig, vocab_ids: np.ndarray | None = None) -> Mod
     return dataclasses.replace(
         fns,
         head=lambda p: model_lib.lm_head_rows(config, model_lib.lm_head_params(config, p), vocab.columns),
-        logits=lambda head, h: cut.apply({"params": head}, h, method="logits"),
+        vocab_major_logits=lambda head, h: cut.apply({"params": head}, h, method="vocab_major_logits"),
         vocab=vocab,
         keep_vocab=lambda p: model_lib.tie_vocab_rows(config, p, ids, vocab.shared),
     )

@@ -10,7 +10,7 @@ Functional API, every method a pure function of `(params, inputs)`:
     last, cache = model.apply({"params": params}, batch, cache, method="prefill")  # [V, B] logits at T-1
     last, cache = model.apply({"params": params}, tokens, positions, cache, method="decode_step")  # [B], [3, B]
 
-Generation's logits are vocabulary-major, `[V, B]` (`next_logits`).
+Generation's logits and the training loss's chunks are vocabulary-major, `[V, B]` (`vocab_major_logits`).
 
 `batch` is a `models.batch.Batch`: `input_ids` [B, T], `attention_mask` [B, T] (segment ids; 0 = padding),
 `positions` [3, B, T] (from `input_pipeline.positions.rope_index`) and, when the batch has images, `rgb` (the dict of
@@ -290,10 +290,10 @@ class SpatialPointModel(nn.Module):
             return self.language_model.attend(hidden)
         return self.lm_head(hidden)
 
-    def next_logits(self, hidden: Array) -> Array:
-        """The LM head at one position per row (generation), vocabulary-major: [B, D] → [V, B], `logits` transposed;
-        tied, as `language_model.attend_vocab_major` (the head's fastest form on XLA:CPU; the greedy choice then
-        reduces over V in place)."""
+    def vocab_major_logits(self, hidden: Array) -> Array:
+        """The LM head over a batch of rows, vocabulary-major: [B, D] → [V, B], `logits` transposed (generation's
+        next-token logits, the training loss's chunks); tied, as `language_model.attend_vocab_major` (the head's
+        fastest form on XLA:CPU; the greedy choice then reduces over V in place)."""
         if self.config.tie_word_embeddings:
             return self.language_model.attend_vocab_major(hidden)
         return self.lm_head(hidden).T
@@ -302,7 +302,7 @@ class SpatialPointModel(nn.Module):
         """Runs the (left-padded) prompt into an empty `cache`; returns the last position's logits [V, B] and it."""
         embeds, deepstack = self.embed(batch)
         hidden, cache = self.language_model(embeds, batch.positions, batch.attention_mask, deepstack, cache)
-        return self.next_logits(hidden[:, -1]), cache
+        return self.vocab_major_logits(hidden[:, -1]), cache
 
     def decode_step(self, tokens: Array, positions: Array, cache: KVCache) -> tuple[Array, KVCache]:
         """One token per row: tokens [B], positions [3, B] → (logits [V, B], cache advanced by one slot).
@@ -313,4 +313,4 @@ class SpatialPointModel(nn.Module):
         ids = tokens[:, None]
         embeds = self.language_model.embed(ids)
         hidden, cache = self.language_model(embeds, positions[:, :, None], jnp.ones_like(ids, jnp.int32), None, cache)
-        return self.next_logits(hidden[:, 0]), cache
+        return self.vocab_major_logits(hidden[:, 0]), cache

@@ -82,8 +82,8 @@ def greedy_token(logits: Array) -> Array:
 
 
 def next_token(logits: Array, sampling: SamplingConfig, rng: Array) -> Array:
-    """Vocabulary-major logits [V, B] (as the model's `next_logits` gives them) → token ids [B] int32 (argmax, or a
-    draw from the filtered distribution)."""
+    """Vocabulary-major logits [V, B] (as the model's `vocab_major_logits` gives them) → token ids [B] int32 (argmax,
+    or a draw from the filtered distribution)."""
     if not sampling.do_sample:
         return greedy_token(logits)
     return jax.random.categorical(rng, filter_logits(logits.T, sampling), axis=-1).astype(jnp.int32)
@@ -109,7 +109,8 @@ def decode_loop(
 
     Args:
       step: `(tokens [B] int32, positions [B] int32, cache) -> (logits [V, B], cache)`: one decoding step at the given
-        (1D, broadcast over the three M-RoPE axes) positions; logits vocabulary-major, as the model's `next_logits`.
+        (1D, broadcast over the three M-RoPE axes) positions; logits vocabulary-major, as the model's
+        `vocab_major_logits`.
       first_logits: [V, B] logits at the last prompt token (from the prefill).
       cache: the KV cache after the prefill, with room for `max_new_tokens - 1` more tokens.
       next_positions: [B] position of the first new token (`len_b + delta_b`).

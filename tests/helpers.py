@@ -52,8 +52,8 @@ class TinyLM(nn.Module):
         h = emb[batch.input_ids] + feature  # [B, T, W]
         return h * jnp.nan if self.poison else h
 
-    def logits(self, h: jnp.ndarray) -> jnp.ndarray:
-        return h @ self.variables["params"]["embedding"].T
+    def vocab_major_logits(self, h: jnp.ndarray) -> jnp.ndarray:  # [C, D] -> [V, C]
+        return self.variables["params"]["embedding"] @ h.T
 
 
 def tiny_lm(poison: bool = False) -> ModelFns:
@@ -65,7 +65,7 @@ def tiny_lm(poison: bool = False) -> ModelFns:
         init=lambda rng: {"language_model": m.init(rng, example)["params"]},
         hidden=lambda p, b: m.apply({"params": p["language_model"]}, b),
         head=lambda p: {"embedding": p["language_model"]["embedding"]},
-        logits=lambda head, h: m.apply({"params": head}, h, method="logits"),
+        vocab_major_logits=lambda head, h: m.apply({"params": head}, h, method="vocab_major_logits"),
     )
 
 

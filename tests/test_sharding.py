@@ -176,7 +176,7 @@ COLLECTIVES = ("all-reduce", "reduce-scatter", "all-gather", "all-to-all", "coll
 
 def _head_loop_collectives(hlo: str) -> list[list[tuple[int, ...]]]:
     """For each while loop of a compiled module whose own body (its fusions and calls, not nested loops) runs the LM
-    head (a dot from `SpatialPointModel.logits`): the shapes of the arrays its collectives produce."""
+    head (a dot from `SpatialPointModel.vocab_major_logits`): the shapes of the arrays its collectives produce."""
     computations, name = {}, None
     for line in hlo.splitlines():
         if line and not line.startswith(" ") and line.rstrip().endswith("{"):
@@ -203,7 +203,7 @@ def _head_loop_collectives(hlo: str) -> list[list[tuple[int, ...]]]:
     for lines in computations.values():
         for line in lines:
             body = re.search(r" while\(.*body=%([\w.\-]+)", line)
-            if body and any(" dot(" in x and "SpatialPointModel.logits" in x for x in own(body.group(1))):
+            if body and any(" dot(" in x and "SpatialPointModel.vocab_major_logits" in x for x in own(body.group(1))):
                 moved = []
                 for x in own(body.group(1)):
                     op = next((k for k in COLLECTIVES if f" {k}(" in x or f" {k}-start(" in x), None)

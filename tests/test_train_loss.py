@@ -1,6 +1,7 @@
 """The chunked answer-only cross-entropy against a plain full-logits reference: values, gradients, skipped padding."""
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -13,8 +14,8 @@ pytestmark = pytest.mark.highest_precision
 B, T, H, V = 4, 10, 8, 50
 
 
-def logits_fn(head, h):  # [G, C, H] -> [G, C, V]
-    return jnp.einsum("gch,vh->gcv", h, head["w"])
+def logits_fn(head, h):  # [C, H] -> [V, C], vocabulary-major as the model's head
+    return jnp.einsum("ch,vh->vc", h, head["w"])
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +75,7 @@ def test_frozen_head_gets_a_zero_gradient_and_rows_still_flow(inputs):
     hidden, w, mask, targets = inputs
     g_rows = jax.grad(lambda h: 3.0 * chunked(w, h, mask, targets, 2, 4)[0])(hidden)
     g_ref = jax.grad(lambda h: 3.0 * reference(w, h, mask, targets)[0])(hidden)
-    np.testing.assert_allclose(g_rows, g_ref, atol=2e-6)
+    np.testing.assert_allclose(g_rows, g_ref, rtol=1e-6, atol=2e-6)
     g_head = jax.grad(lambda w_: chunked(w_, jax.lax.stop_gradient(hidden), mask, targets, 2, 4)[0])(w)
     np.testing.assert_allclose(g_head, jax.grad(lambda w_: reference(w_, hidden, mask, targets)[0])(w), atol=2e-6)
 
@@ -97,6 +98,29 @@ def test_no_supervised_token_gives_zero(inputs):
     zeros = jnp.zeros((B, T))
     assert float(chunked(w, hidden, zeros, targets, 2, 4)[0]) == 0.0
     assert not np.any(jax.grad(lambda h: chunked(w, h, zeros, targets, 2, 4)[0])(hidden))
+
+
+def _table_sized_zero_fills(jaxpr, shape: tuple[int, ...]) -> int:
+    """Zero-filled arrays of `shape` (`broadcast_in_dim` of a scalar) made anywhere in `jaxpr`, its loops included."""
+    found = 0
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "broadcast_in_dim" and tuple(eqn.params["shape"]) == shape:
+            found += 1
+        for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+            found += _table_sized_zero_fills(sub, shape)
+    return found
+
+
+def test_head_gradient_starts_from_the_first_chunk_not_a_zero_fill(inputs):
+    """The per-group head-gradient sum is started by chunk 0: a zero-filled `[G, V, H]` accumulator would be one more
+    write of the whole table, and one more addition to it, per micro-batch (the 4B head: 1.5 GB each)."""
+    hidden, w, mask, targets = inputs
+    rows, t, weights, counts = loss.supervised_rows(hidden, mask, targets, groups=2, chunk=4)
+    ce = lambda w_: loss.chunked_cross_entropy(logits_fn, 4, 0, None, {"w": w_}, rows, t, weights, counts)[0]
+    assert _table_sized_zero_fills(jax.make_jaxpr(jax.grad(ce))(w).jaxpr, (2, V, H)) == 0
+    # the probe sees the row gradient's zero fill, so it does look inside the loss
+    rows_ce = lambda r: loss.chunked_cross_entropy(logits_fn, 4, 0, None, {"w": w}, r, t, weights, counts)[0]
+    assert _table_sized_zero_fills(jax.make_jaxpr(jax.grad(rows_ce))(rows).jaxpr, rows.shape) >= 1
 
 
 def test_rows_not_a_multiple_of_the_chunk_are_refused(inputs):

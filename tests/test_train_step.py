@@ -52,7 +52,7 @@ FNS = ModelFns(
     init=lambda rng: MODEL.init(rng, micro_batch(0))["params"],
     hidden=lambda p, b: MODEL.apply({"params": p}, b),
     head=lambda p: {"embedding": p["embedding"]},
-    logits=lambda head, h: MODEL.apply({"params": head}, h, method=Toy.lm_head),
+    vocab_major_logits=lambda head, h: MODEL.apply({"params": head}, h, method=Toy.lm_head).T,
 )
 
 

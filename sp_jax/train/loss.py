@@ -12,7 +12,9 @@ With V = 151936 the LM head dominates a small model's step, and answers are shor
    (the "fused linear cross-entropy" of Liger / vocab tiling in MaxText). Each shard group's chunk runs on its own
    shard against the head gathered once before the loop, and every sum is carried per group and added up after
    it: on a mesh nothing vocabulary-sized crosses devices per chunk.
-3. With a head cut to the rows a data set uses (`models.adapter.VocabRows`), the last column of the logits is the one
+3. Each chunk's logits are vocabulary-major, `[V, C]`: on XLA:CPU a chunk (its logits, row and table gradients)
+   then runs 8-40% faster than as `[C, V]` at 32-96 rows (docs/performance.md, train step).
+4. With a head cut to the rows a data set uses (`models.adapter.VocabRows`), the last row of the logits is the one
    logit of `absent` vocabulary rows tied to one shared row: it enters the log-sum-exp and the softmax `absent` times
    (as `logit + log(absent)`), the argmax of "correct" once.
 
@@ -32,7 +34,7 @@ import jax.numpy as jnp
 from sp_jax.models.adapter import ModelFns
 from sp_jax.models.batch import Batch
 
-LogitsFn = Callable[[Any, jax.Array], jax.Array]  # (head params, hidden [G, C, H]) -> logits [G, C, V]
+LogitsFn = Callable[[Any, jax.Array], jax.Array]  # (head params, rows [C, H]) -> logits [V, C], vocabulary-major
 HeadFn = Callable[[Any], Any]  # head params -> the same values in the form the chunk loop uses
 
 
@@ -96,57 +98,58 @@ def _chunk_loop(
     n = rows.shape[1]
     if n % chunk:
         raise ValueError(f"{n} rows per shard group are not a multiple of the chunk {chunk}")
-    g = rows.shape[0]
     num_chunks = (jnp.max(counts, initial=0) + chunk - 1) // chunk  # data-dependent; padding-only chunks are skipped
-    zero = jnp.zeros((g,), jnp.float32)
-    d_head = jax.tree.map(lambda p: jnp.zeros((g, *p.shape), p.dtype), head) if grad_head else None
-    d_rows = jnp.zeros_like(rows) if grad_rows else None
     # The arrays the loop multiplies by, made once before it; the gradient is accumulated in `head`'s own dtypes.
     used = head if prepare_head is None else prepare_head(head)
-    group_logits = lambda hd, h: logits_fn(hd, h[None])[0]  # [C, H] -> [C, V]
 
     def group_chunk(h: jax.Array, t: jax.Array, w: jax.Array):
         """One group's chunk: rows h [C, H], targets t and weights w [C] -> (CE sum, correct sum, head gradient,
         row gradient [C, H]); the gradients None unless asked for."""
         if grad_head or grad_rows:
-            logits, vjp = jax.vjp(group_logits, used, h)
+            logits, vjp = jax.vjp(logits_fn, used, h)
         else:
-            logits = group_logits(used, h)
-        logits32 = logits.astype(jnp.float32)  # CE in fp32 even under bf16 compute
+            logits = logits_fn(used, h)
+        logits32 = logits.astype(jnp.float32)  # [V, C]; CE in fp32 even under bf16 compute
         # One exp pass serves the log-sum-exp and the softmax; "correct" compares with the max the lse needs anyway
-        # (an argmax would be one more pass over [C, V]).
-        if absent:  # the last column stands for `absent` rows with that logit each; "correct" counts it once
-            best = jnp.max(logits32, axis=-1)
-            logits32 = logits32.at[:, -1].add(jnp.log(jnp.float32(absent)))
-        top = jnp.max(logits32, axis=-1, keepdims=True)
+        # (an argmax would be one more pass over [V, C]).
+        if absent:  # the last row stands for `absent` vocabulary rows with that logit each; "correct" counts it once
+            best = jnp.max(logits32, axis=0)
+            logits32 = logits32.at[-1].add(jnp.log(jnp.float32(absent)))
+        top = jnp.max(logits32, axis=0, keepdims=True)
         if not absent:
-            best = top[:, 0]
+            best = top[0]
         exp = jnp.exp(logits32 - top)
-        total = jnp.sum(exp, axis=-1, keepdims=True)
-        target_logit = jnp.take_along_axis(logits32, t[:, None], axis=-1)[:, 0]
-        ce = jnp.sum((top[:, 0] + jnp.log(total[:, 0]) - target_logit) * w)
+        total = jnp.sum(exp, axis=0, keepdims=True)
+        target_logit = jnp.take_along_axis(logits32, t[None], axis=0)[0]
+        ce = jnp.sum((top[0] + jnp.log(total[0]) - target_logit) * w)
         correct = jnp.sum((target_logit >= best) * w)
         if not (grad_head or grad_rows):
             return ce, correct, None, None
         # d CE / d logits = softmax - onehot(target), per row times its weight.
-        d_logits = (exp * (w[:, None] / total)).at[jnp.arange(chunk), t].add(-w)
+        d_logits = (exp * (w / total)).at[t, jnp.arange(chunk)].add(-w)
         g_head, g_rows = vjp(d_logits.astype(logits.dtype))
         return ce, correct, g_head, g_rows
 
+    def chunk_at(i):
+        """Chunk i of every group (vmapped over G): CE, correct [G], head gradient [G, ...], row gradient [G, C, H]."""
+        part = lambda x: jax.lax.dynamic_slice_in_dim(x, i * chunk, chunk, axis=1)
+        return jax.vmap(group_chunk)(part(rows), part(targets), part(weights))
+
     def body(i, carry):
         ce_sum, correct_sum, d_head, d_rows = carry
-        start = i * chunk
-        h_c = jax.lax.dynamic_slice_in_dim(rows, start, chunk, axis=1)  # [G, C, H]
-        t_c = jax.lax.dynamic_slice_in_dim(targets, start, chunk, axis=1)  # [G, C]
-        w_c = jax.lax.dynamic_slice_in_dim(weights, start, chunk, axis=1)  # [G, C]
-        ce, correct, g_head, g_rows = jax.vmap(group_chunk)(h_c, t_c, w_c)  # per group: [G, ...]
+        ce, correct, g_head, g_rows = chunk_at(i)
         if grad_head:
             d_head = jax.tree.map(lambda d, u: d + u.astype(d.dtype), d_head, g_head)
         if grad_rows:
-            d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), start, axis=1)
+            d_rows = jax.lax.dynamic_update_slice_in_dim(d_rows, g_rows.astype(rows.dtype), i * chunk, axis=1)
         return ce_sum + ce, correct_sum + correct, d_head, d_rows
 
-    ce_sum, correct_sum, d_head, d_rows = jax.lax.fori_loop(0, num_chunks, body, (zero, zero, d_head, d_rows))
+    # Chunk 0 starts every sum, so no zero-filled head gradient is written and then added to (a pass over [G, V, H]
+    # each). It is computed even when no row is used: zero weights give zero sums and gradients.
+    ce, correct, g_head, g_rows = chunk_at(0)
+    d_head = jax.tree.map(lambda u, p: u.astype(p.dtype), g_head, head) if grad_head else None
+    d_rows = jnp.zeros_like(rows).at[:, :chunk].set(g_rows.astype(rows.dtype)) if grad_rows else None
+    ce_sum, correct_sum, d_head, d_rows = jax.lax.fori_loop(1, num_chunks, body, (ce, correct, d_head, d_rows))
     if grad_head:
         d_head = jax.tree.map(lambda d: jnp.sum(d, axis=0), d_head)
     return jnp.sum(ce_sum), jnp.sum(correct_sum), d_head, d_rows
@@ -166,8 +169,9 @@ def chunked_cross_entropy(
 ) -> tuple[jax.Array, jax.Array]:
     """(sum of `weights · CE(logits_fn(head, rows), targets)`, sum of `weights · [target has the largest logit]`).
 
-    rows [G, N, H] with each group's `counts[g]` used rows first (`supervised_rows`), targets / weights [G, N].
-    `absent` > 0: the last column of `logits_fn`'s output is the logit of `absent` vocabulary rows tied to one row
+    rows [G, N, H] with each group's `counts[g]` used rows first (`supervised_rows`), targets / weights [G, N];
+    `logits_fn` (head, rows [C, H]) -> logits [V, C] is the head vocabulary-major (`ModelFns.vocab_major_logits`).
+    `absent` > 0: the last row of `logits_fn`'s output is the logit of `absent` vocabulary rows tied to one row
     (targets are never among them). `prepare_head`: `head` -> what `logits_fn` is given instead, the same values
     (cast to the compute dtype, laid out for the loop); None gives it `head`.
     Differentiable w.r.t. `head` and `rows` (the correct count has zero gradient).
@@ -227,9 +231,9 @@ def loss_sums(fns: ModelFns, params: Any, batch: Batch, groups: int, chunk: int)
         targets, absent = fns.vocab.index(targets), fns.vocab.absent
     rows, targets, weights, counts = supervised_rows(hidden, batch.loss_mask, targets, groups, chunk)
     head = fns.head(params)
-    compute = jax.eval_shape(fns.logits, head, rows[:, :1]).dtype
+    compute = jax.eval_shape(fns.vocab_major_logits, head, rows[0, :1]).dtype
     ce, correct = chunked_cross_entropy(
-        fns.logits,
+        fns.vocab_major_logits,
         chunk,
         absent,
         functools.partial(_gathered_head, fns.head_axes, compute),
