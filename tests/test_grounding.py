@@ -165,7 +165,12 @@ def train_and_score(
     heldout = collate(task, task.heldout)
     other = collate(task, [task.heldout[(i + HELDOUT // 2) % HELDOUT] for i in range(HELDOUT)])
     other = heldout.replace(rgb=other.rgb)  # the same tokens (answers), another frame's image
-    logits = jax.jit(lambda p, b: model.logits(model.head(p), model.hidden(p, b)))
+
+    @jax.jit
+    def logits(p, b):  # [B, T, V], from the head's vocabulary-major [V, B·T]
+        hidden = model.hidden(p, b)
+        flat = model.vocab_major_logits(model.head(p), hidden.reshape(-1, hidden.shape[-1]))
+        return flat.T.reshape(*hidden.shape[:-1], -1)
 
     def answer_ce(batch: dict) -> float:
         logp = jax.nn.log_softmax(np.asarray(logits(params, batch), np.float64), -1)
