@@ -65,7 +65,7 @@ class ModelFns:
     vocab_major_logits: Callable[[Any, jax.Array], jax.Array]  # (head subtree, rows [C, H]) -> logits [V, C]
     head_axes: Any = None  # logical axes of the `head` subtree's leaves, "vocab" among them (None: not known)
     check_batch: Callable[[Batch], None] = _no_check  # host-side consistency check of one micro-batch
-    vocab: VocabRows | None = None  # `head`/`logits` cover only these rows (None: the whole vocabulary)
+    vocab: VocabRows | None = None  # `head`/`vocab_major_logits` cover only these rows (None: the whole vocabulary)
     keep_vocab: Callable[[Any], Any] = lambda params: params  # params -> params with the rows outside `vocab` tied
 
 

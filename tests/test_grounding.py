@@ -24,6 +24,7 @@ from sp_jax.configs.mini import get_config as mini_config
 from sp_jax.input_pipeline import processor as processor_lib
 from sp_jax.models import batch as batch_lib
 from sp_jax.models.adapter import build_model
+from sp_jax.models.model import SpatialPointModel
 from sp_jax.train import state as train_state
 from sp_jax.train import step as st
 
@@ -165,12 +166,8 @@ def train_and_score(
     heldout = collate(task, task.heldout)
     other = collate(task, [task.heldout[(i + HELDOUT // 2) % HELDOUT] for i in range(HELDOUT)])
     other = heldout.replace(rgb=other.rgb)  # the same tokens (answers), another frame's image
-
-    @jax.jit
-    def logits(p, b):  # [B, T, V], from the head's vocabulary-major [V, B·T]
-        hidden = model.hidden(p, b)
-        flat = model.vocab_major_logits(model.head(p), hidden.reshape(-1, hidden.shape[-1]))
-        return flat.T.reshape(*hidden.shape[:-1], -1)
+    module = SpatialPointModel(cfg)
+    logits = jax.jit(lambda p, b: module.apply({"params": p}, model.hidden(p, b), method="logits"))  # [B, T, V]
 
     def answer_ce(batch: dict) -> float:
         logp = jax.nn.log_softmax(np.asarray(logits(params, batch), np.float64), -1)
